@@ -1,0 +1,199 @@
+"""The per-step predictor and the scanned rollout at tiny sizes (32 px, width 1/8)."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vtjax import config as C
+from vtjax import model, predictor
+
+B, T, SIZE = 2, 6, 32
+
+
+def tiny(**model_fields):
+    return C.replace(
+        C.Config(),
+        data={"image_size": SIZE, "seq_len": T},
+        model={"width": 0.125, **model_fields},
+        train={"context_frames": 2},
+    )
+
+
+def make_batch(seed=0, batch=B, steps=T):
+    rng = np.random.default_rng(seed)
+    return {
+        "vision": jnp.asarray(rng.random((batch, steps, SIZE, SIZE, 3)), jnp.float32),
+        "tactile": jnp.asarray(rng.random((batch, steps, SIZE, SIZE, 3)), jnp.float32),
+        "action": jnp.asarray(rng.standard_normal((batch, steps, 6)), jnp.float32),
+    }
+
+
+def loop_rollout(params, config, batch, context_frames):
+    """A plain Python loop over time calling the per-step predictor: the rollout's oracle."""
+    target, condition = config.model.target, config.model.condition
+    state = predictor.zero_state(config, batch[target].shape[0])
+    predictions, previous = [], None
+    for t in range(batch[target].shape[1] - 1):
+        frame = batch[target][:, t] if t < context_frames else previous
+        cond = None if condition == "none" else batch[condition][:, t]
+        action = batch["action"][:, t + 1] if config.model.use_action else None
+        previous, state, _ = predictor.step(params, config, state, frame, cond, action)
+        predictions.append(previous)
+    return jnp.stack(predictions, axis=1)
+
+
+@pytest.fixture(scope="module")
+def default_setup():
+    config = tiny()
+    return config, model.init_params(config, jax.random.key(0)), make_batch()
+
+
+def test_scanned_rollout_equals_python_loop_outputs_and_gradients(default_setup):
+    config, params, batch = default_setup
+    scanned = model.jit_rollout(params, config, batch, context_frames=2)
+    looped = loop_rollout(params, config, batch, 2)
+    np.testing.assert_allclose(scanned, looped, atol=1e-5)
+
+    def loop_loss(p):
+        return jnp.mean(jnp.square(loop_rollout(p, config, batch, 2) - batch["vision"][:, 1:]))
+
+    value, grads = model.loss_and_grad(params, config, batch, context_frames=2)
+    want_value, want_grads = jax.jit(jax.value_and_grad(loop_loss))(params)
+    np.testing.assert_allclose(value, want_value, rtol=1e-5)
+    flat_got = jax.tree.leaves_with_path(grads)
+    flat_want = dict(jax.tree.leaves_with_path(want_grads))
+    for path, g in flat_got:
+        w = flat_want[path]
+        scale = float(jnp.max(jnp.abs(w))) + 1e-12
+        assert float(jnp.max(jnp.abs(g - w))) <= 1e-5 * max(1.0, scale) + 1e-7, path
+
+
+def test_unrolled_rollout_equals_scanned(default_setup):
+    config, params, batch = default_setup
+    unrolled = C.replace(config, model={"unroll": True})
+    np.testing.assert_allclose(
+        model.jit_rollout(params, unrolled, batch, context_frames=2),
+        model.jit_rollout(params, config, batch, context_frames=2),
+        atol=1e-5,
+    )
+
+
+@pytest.mark.parametrize("context_frames", [1, 3])
+def test_teacher_forcing_feeds_exactly_the_context_frames(default_setup, context_frames):
+    config, params, batch = default_setup
+    base = model.jit_rollout(params, config, batch, context_frames=context_frames)
+    noise = jnp.asarray(np.random.default_rng(5).random(batch["vision"].shape[2:]), jnp.float32)
+    for frame in range(T):
+        perturbed = dict(batch, vision=batch["vision"].at[:, frame].add(noise))
+        out = model.jit_rollout(params, config, perturbed, context_frames=context_frames)
+        changed = np.abs(np.asarray(out - base)).max(axis=(0, 2, 3, 4)) > 1e-6
+        if frame < context_frames:
+            # a ground-truth input at step `frame` changes that prediction and all later ones
+            assert not changed[:frame].any() and changed[frame:].all(), (frame, changed)
+        else:
+            assert not changed.any(), (frame, changed)
+
+
+def test_condition_and_action_reach_the_prediction(default_setup):
+    config, params, batch = default_setup
+    base = model.jit_rollout(params, config, batch, context_frames=2)
+    for key in ("tactile", "action"):
+        other = dict(batch, **{key: batch[key][::-1]})
+        out = model.jit_rollout(params, config, other, context_frames=2)
+        assert float(jnp.max(jnp.abs(out - base))) > 1e-6, key
+
+
+def test_vision_input_replaces_vision_as_input_only():
+    config = tiny(target="tactile", condition="vision")
+    params = model.init_params(config, jax.random.key(3))
+    batch = make_batch(1)
+    occluded = dict(batch, vision_input=batch["vision"] * 0)
+    zeroed = dict(batch, vision=batch["vision"] * 0)
+    np.testing.assert_allclose(
+        model.jit_rollout(params, config, occluded, context_frames=2),
+        model.jit_rollout(params, config, zeroed, context_frames=2),
+        atol=1e-6,
+    )
+
+
+COMBINATIONS = [
+    (target, condition, use_action, fusion)
+    for target, condition, use_action, fusion in itertools.product(
+        ("vision", "tactile"), ("none", "vision", "tactile"), (True, False), C.FUSIONS
+    )
+    if condition != target
+]
+
+
+@pytest.mark.parametrize("target,condition,use_action,fusion", COMBINATIONS)
+def test_shapes_for_every_ablation(target, condition, use_action, fusion):
+    config = tiny(target=target, condition=condition, use_action=use_action, fusion=fusion)
+    params = model.init_params(config, jax.random.key(0))
+    assert ("condition_encoder" in params) == (condition != "none")
+    assert len([k for k in params["target_encoder"] if k.startswith("lstm")]) == 4
+    out = jax.eval_shape(
+        lambda p, b: model.rollout(p, config, b, context_frames=2, return_aux=True),
+        params,
+        make_batch(),
+    )
+    predictions, aux = out
+    assert predictions.shape == (B, T - 1, SIZE, SIZE, 3)
+    assert aux["masks"].shape == (B, T - 1, SIZE, SIZE, 11)
+    assert aux["kernels"].shape == (B, T - 1, 5, 5, 10)
+    assert aux["latent"].shape == (B, T - 1, SIZE // 8, SIZE // 8, 8)
+
+
+def test_paper_model_parameter_names_and_sizes():
+    config = C.replace(C.Config(), data={"image_size": 256})
+    shapes = jax.eval_shape(lambda k: model.init_params(config, k), jax.random.key(0))
+    names = model.param_shapes(shapes)
+    assert names["target_encoder/lstm1/gates/kernel"] == (5, 5, 64, 128)
+    assert names["condition_encoder/lstm2/gates/kernel"] == (5, 5, 96, 256)
+    assert names["fusion/lstm1/gates/kernel"] == (5, 5, 256, 512)
+    # CDNA dense layer: flatten of the 32 x 32 x 64 bottleneck to 10 kernels of 5 x 5
+    assert names["cdna_kernels/kernel"] == (32 * 32 * 64, 250)
+    assert names["mask_decoder/logits/kernel"] == (1, 1, 64, 11)
+    assert "bias" not in shapes["target_encoder"]["enc0"]  # conv followed by LayerNorm
+
+
+def test_masks_sum_to_one_and_kernels_normalised(default_setup):
+    config, params, batch = default_setup
+    _, aux = model.jit_rollout(params, config, batch, context_frames=2, return_aux=True)
+    np.testing.assert_allclose(np.asarray(aux["masks"]).sum(-1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(aux["kernels"]).sum((2, 3)), 1.0, atol=1e-5)
+    assert float(aux["kernels"].min()) >= 0
+
+
+def test_finn_schedule_counts_follow_the_published_curve():
+    counts = [int(model.finn_ground_truth_count(s, 32, 900.0)) for s in (0, 5000, 6000, 9851)]
+    want = [round(32 * 900 / (900 + np.exp(s / 900))) for s in (0, 5000, 6000, 9851)]
+    assert counts == want
+    assert counts[0] == 32 and counts[-1] == 0
+
+
+def test_scheduled_sampling_exact_count_and_no_retrace(default_setup):
+    from vtjax.rollout import ground_truth_mask
+
+    mask = np.asarray(ground_truth_mask(5, 8, 2, jnp.int32(3), jax.random.key(0)))
+    assert mask[:2].all()
+    assert (mask[2:].sum(axis=1) == 3).all()
+    assert len({tuple(row) for row in mask[2:]}) > 1  # a fresh subset per step
+
+    config, params, batch = default_setup
+    fn = jax.jit(model.loss, static_argnames=("config", "context_frames"))
+    values = [
+        fn(
+            params,
+            config,
+            batch,
+            context_frames=2,
+            ground_truth_count=jnp.int32(n),
+            key=jax.random.key(n),
+        )
+        for n in (0, 1, 2)
+    ]
+    assert fn._cache_size() == 1
+    assert len({float(v) for v in values}) > 1

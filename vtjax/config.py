@@ -1,0 +1,384 @@
+"""Typed, frozen experiment configuration.
+
+A config is four sections (`data`, `model`, `train`, `eval`) of frozen dataclasses, so a whole
+`Config` is hashable and can be a static argument of `jax.jit`. Experiment files in `configs/` are
+JSON objects with the same sections; a file may name a `"base"` file (relative to itself) whose
+values it overrides. Command-line overrides (`--set train.batch_size=4`) change one field each.
+Unknown sections or keys and values of the wrong type are errors that list what is valid.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import types
+import typing
+from typing import Any
+
+MODALITIES = ("vision", "tactile")
+CONDITIONS = ("none", *MODALITIES)
+FUSIONS = ("concat", "conv", "convlstm_cbam")
+SCHEDULES = ("none", "finn")
+SYNTH_OBJECTS = ("screw", "ball", "mixed")
+
+
+class ConfigError(ValueError):
+    """A config file, key or value is invalid; the message says which and what is valid."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where the trials come from and how windows are cut.
+
+    `root` empty means the built-in synthetic dataset, generated once under `synthetic_dir`.
+    `occlusion_box` is `(y0, x0, y1, x1)` in fractions of the frame; empty means the per-frame
+    contact box from `state.csv`.
+    """
+
+    root: str = ""
+    image_size: int = 64
+    seq_len: int = 15
+    stride: int = 1
+    split_ratio: tuple[int, int, int] = (40, 15, 5)
+    split_seed: int = 0
+    skip_defective: bool = False
+    occlude: bool = False
+    occlusion_box: tuple[float, ...] = ()
+    prefetch: int = 2
+    synthetic_dir: str = "data/synthetic"
+    synthetic_trials: int = 60
+    synthetic_objects: str = "screw"
+    synthetic_seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Architecture (model-spec A1, A2). One code path serves every ablation through these fields.
+
+    `width` multiplies every channel count (1.0 is the paper model; 0.25 a small CPU model).
+    `action_offset` = 1 feeds the action of the predicted frame t+1 at step t.
+    """
+
+    target: str = "vision"
+    condition: str = "tactile"
+    use_action: bool = True
+    action_dim: int = 6
+    action_offset: int = 1
+    fusion: str = "convlstm_cbam"
+    fusion_lstm_layers: int = 1
+    num_kernels: int = 10
+    kernel_size: int = 5
+    width: float = 1.0
+    cbam_reduction: int = 16
+    layer_norm_epsilon: float = 1e-5
+    unroll: bool = False
+    remat: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation, teacher forcing (model-spec A3), logging and checkpoint cadence."""
+
+    steps: int = 2000
+    batch_size: int = 8
+    seed: int = 0
+    learning_rate: float = 1e-3
+    context_frames: int = 4
+    schedule: str = "none"
+    schedule_k: float = 900.0
+    loss_after_context: bool = False
+    log_every: int = 10
+    eval_every: int = 500
+    eval_batches: int = 8
+    checkpoint_every: int = 500
+    max_to_keep: int = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation protocol: only frame 0 is ground truth by default, as in the paper."""
+
+    split: str = "test"
+    context_frames: int = 1
+    batch_size: int = 8
+    num_samples: int = 4
+    error_thresholds: tuple[int, ...] = (15, 20)
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """A whole experiment: data, model, training and evaluation."""
+
+    data: DataConfig = DataConfig()
+    model: ModelConfig = ModelConfig()
+    train: TrainConfig = TrainConfig()
+    eval: EvalConfig = EvalConfig()
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
+SECTIONS = {
+    "data": DataConfig,
+    "model": ModelConfig,
+    "train": TrainConfig,
+    "eval": EvalConfig,
+}
+
+
+def _fail(condition: bool, message: str) -> None:
+    if not condition:
+        raise ConfigError(message)
+
+
+def validate(config: Config) -> None:
+    """Checks combinations that no single field's type can express."""
+    m, d, t, e = config.model, config.data, config.train, config.eval
+    _fail(m.target in MODALITIES, f"model.target={m.target!r}: choose one of {MODALITIES}")
+    _fail(m.condition in CONDITIONS, f"model.condition={m.condition!r}: choose one of {CONDITIONS}")
+    _fail(
+        m.condition != m.target,
+        f"model.condition={m.condition!r} equals model.target: the condition must be the other "
+        "sense or 'none'",
+    )
+    _fail(m.fusion in FUSIONS, f"model.fusion={m.fusion!r}: choose one of {FUSIONS}")
+    _fail(m.fusion_lstm_layers >= 1, "model.fusion_lstm_layers must be >= 1")
+    _fail(m.num_kernels >= 1, "model.num_kernels must be >= 1")
+    _fail(
+        m.kernel_size >= 1 and m.kernel_size % 2 == 1,
+        f"model.kernel_size={m.kernel_size}: CDNA kernels need an odd size (centred 'SAME')",
+    )
+    _fail(m.width > 0, "model.width must be > 0")
+    _fail(m.action_dim >= 1, "model.action_dim must be >= 1")
+    _fail(m.action_offset in (0, 1), "model.action_offset must be 0 or 1")
+    _fail(m.cbam_reduction >= 1, "model.cbam_reduction must be >= 1")
+    _fail(m.layer_norm_epsilon > 0, "model.layer_norm_epsilon must be > 0")
+    _fail(
+        d.image_size >= 8 and d.image_size % 8 == 0,
+        f"data.image_size={d.image_size}: must be a multiple of 8 (three stride-2 encoder stages)",
+    )
+    _fail(d.seq_len >= 2, "data.seq_len must be >= 2 (one input frame and one prediction)")
+    _fail(d.stride >= 1, "data.stride must be >= 1")
+    _fail(
+        len(d.split_ratio) == 3 and all(r >= 0 for r in d.split_ratio) and d.split_ratio[0] > 0,
+        f"data.split_ratio={d.split_ratio}: give three non-negative numbers (train, val, test), "
+        "train > 0",
+    )
+    _fail(
+        len(d.occlusion_box) in (0, 4),
+        f"data.occlusion_box={d.occlusion_box}: give (y0, x0, y1, x1) in fractions, or [] for the "
+        "contact box from state.csv",
+    )
+    if d.occlusion_box:
+        y0, x0, y1, x1 = d.occlusion_box
+        _fail(
+            0 <= y0 < y1 <= 1 and 0 <= x0 < x1 <= 1,
+            f"data.occlusion_box={d.occlusion_box}: need 0 <= y0 < y1 <= 1 and 0 <= x0 < x1 <= 1",
+        )
+    _fail(
+        not d.occlude or m.target == "vision" or m.condition == "vision",
+        "data.occlude=true occludes vision frames, but the model uses no vision: set "
+        "model.target or model.condition to 'vision'",
+    )
+    _fail(
+        d.synthetic_objects in SYNTH_OBJECTS,
+        f"data.synthetic_objects={d.synthetic_objects!r}: choose one of {SYNTH_OBJECTS}",
+    )
+    _fail(d.synthetic_trials >= 1, "data.synthetic_trials must be >= 1")
+    _fail(t.steps >= 0, "train.steps must be >= 0")
+    _fail(t.batch_size >= 1, "train.batch_size must be >= 1")
+    _fail(t.learning_rate > 0, "train.learning_rate must be > 0")
+    _fail(
+        1 <= t.context_frames <= d.seq_len - 1,
+        f"train.context_frames={t.context_frames}: must be in 1..data.seq_len-1 ({d.seq_len - 1})",
+    )
+    _fail(t.schedule in SCHEDULES, f"train.schedule={t.schedule!r}: choose one of {SCHEDULES}")
+    _fail(t.schedule_k > 0, "train.schedule_k must be > 0")
+    _fail(
+        not t.loss_after_context or t.context_frames < d.seq_len - 1,
+        "train.loss_after_context=true leaves no predicted frame to score: lower "
+        "train.context_frames",
+    )
+    for field in ("log_every", "eval_every", "checkpoint_every", "eval_batches", "max_to_keep"):
+        _fail(getattr(t, field) >= 1, f"train.{field} must be >= 1")
+    _fail(e.split in ("train", "val", "test"), f"eval.split={e.split!r}: choose train, val or test")
+    _fail(
+        1 <= e.context_frames <= d.seq_len - 1,
+        f"eval.context_frames={e.context_frames}: must be in 1..data.seq_len-1",
+    )
+    _fail(e.batch_size >= 1, "eval.batch_size must be >= 1")
+    _fail(e.num_samples >= 1, "eval.num_samples must be >= 1")
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """Checks `value` against the field type `tp`; tuples come from JSON lists."""
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        item_type = args[0]
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, item_type, where) for v in value)
+        if len(value) != len(args):
+            raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(_coerce(v, a, where) for v, a in zip(value, args, strict=True))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    if isinstance(tp, types.UnionType):
+        raise TypeError(f"unsupported config field type {tp}")
+    raise TypeError(f"unsupported config field type {_type_name(tp)}")
+
+
+def _section_from_dict(cls: type, values: dict[str, Any], section: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    valid = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(values) - set(valid))
+    if unknown:
+        raise ConfigError(
+            f"unknown key(s) {', '.join(f'{section}.{k}' for k in unknown)}; valid keys in "
+            f"'{section}': {', '.join(valid)}"
+        )
+    return cls(**{k: _coerce(v, hints[k], f"{section}.{k}") for k, v in values.items()})
+
+
+def from_dict(values: dict[str, Any]) -> Config:
+    """Builds a Config from nested dicts (missing keys take their defaults)."""
+    if not isinstance(values, dict):
+        raise ConfigError(f"a config must be a JSON object, got {type(values).__name__}")
+    unknown = sorted(set(values) - set(SECTIONS) - {"name"})
+    if unknown:
+        raise ConfigError(
+            f"unknown section(s) {', '.join(unknown)}; valid: {', '.join([*SECTIONS, 'name'])}"
+        )
+    sections = {}
+    for name, cls in SECTIONS.items():
+        section = values.get(name, {})
+        if not isinstance(section, dict):
+            raise ConfigError(f"section '{name}' must be a JSON object")
+        sections[name] = _section_from_dict(cls, section, name)
+    name = values.get("name", "")
+    if not isinstance(name, str):
+        raise ConfigError(f"name: expected a string, got {name!r}")
+    return Config(**sections, name=name)
+
+
+def to_dict(config: Config) -> dict[str, Any]:
+    """The config as nested JSON-able dicts (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def resolve_path(name: str | pathlib.Path) -> pathlib.Path:
+    """`configs/quickstart`, `configs/quickstart.json` or a bare `quickstart` → the JSON file."""
+    path = pathlib.Path(name)
+    candidates = [path, path.with_name(path.name + ".json")]
+    if len(path.parts) == 1:
+        configs_dir = pathlib.Path(__file__).resolve().parent.parent / "configs"
+        candidates += [configs_dir / path.name, configs_dir / (path.name + ".json")]
+    for candidate in candidates:
+        if candidate.is_file():
+            return candidate
+    raise ConfigError(
+        f"config file {str(name)!r} not found (tried {', '.join(str(c) for c in candidates)})"
+    )
+
+
+def _load_raw(path: pathlib.Path, seen: tuple[pathlib.Path, ...] = ()) -> dict[str, Any]:
+    path = path.resolve()
+    if path in seen:
+        raise ConfigError(f"{path}: 'base' files form a cycle")
+    try:
+        raw = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ConfigError(
+            f"{path}: invalid JSON at line {err.lineno} column {err.colno}: {err.msg}"
+        ) from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: a config must be a JSON object")
+    base = raw.pop("base", None)
+    raw.pop("description", None)
+    if base is None:
+        return raw
+    return _merge(_load_raw(resolve_path(path.parent / base), (*seen, path)), raw)
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """`section.key=value` → (section, key, value); value is read as JSON, else as a string."""
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise ConfigError(f"override {text!r}: write it as section.key=value, e.g. train.steps=100")
+    dotted, raw_value = text.split("=", 1)
+    section, key = dotted.strip().split(".", 1)
+    try:
+        value = json.loads(raw_value)
+    except json.JSONDecodeError:
+        value = raw_value
+    return section, key, value
+
+
+def apply_overrides(values: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Applies `section.key=value` overrides to nested dicts, checking section and key names."""
+    values = json.loads(json.dumps(values))
+    for text in overrides:
+        section, key, value = parse_override(text)
+        if section not in SECTIONS:
+            raise ConfigError(
+                f"override {text!r}: unknown section '{section}'; valid: {', '.join(SECTIONS)}"
+            )
+        valid = [f.name for f in dataclasses.fields(SECTIONS[section])]
+        if key not in valid:
+            raise ConfigError(
+                f"override {text!r}: unknown key '{section}.{key}'; valid keys in '{section}': "
+                f"{', '.join(valid)}"
+            )
+        values.setdefault(section, {})[key] = value
+    return values
+
+
+def load(name: str | pathlib.Path, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Loads a config file (with its bases) and applies command-line overrides."""
+    path = resolve_path(name)
+    raw = _load_raw(path)
+    raw.setdefault("name", path.stem)
+    try:
+        return from_dict(apply_overrides(raw, list(overrides)))
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
+
+
+def replace(config: Config, **sections: dict[str, Any]) -> Config:
+    """A copy of `config` with some fields changed: `replace(c, train={"steps": 5})`."""
+    values = to_dict(config)
+    for section, fields in sections.items():
+        values[section] = {**values.get(section, {}), **fields}
+    return from_dict(values)

@@ -1,0 +1,263 @@
+"""Model blocks as pure functions over explicit parameter pytrees (NHWC, float32).
+
+Every block has an `init_*(key, ...) -> params` and an apply function `f(params, x, ...)`.
+Weights are Glorot-uniform and biases zero (the TF-Slim defaults of the original CDNA code).
+
+Why a custom VJP for convolutions: on XLA CPU, the autodiff gradient of a convolution inside a
+`lax.scan` body keeps non-canonical dimension layouts and runs 30-50x slower than the same code
+unrolled (jax-ml/jax#12868). `conv2d` computes the same function and the same gradients, but its
+backward pass is built only from canonical NHWC/HWIO convolutions, which XLA runs on its fast path
+in and out of loops. Likewise `conv_transpose2x` writes the stride-2 transposed convolution as four
+stride-1 phase convolutions, exact, because `lax.conv_transpose` weight gradients are slow on CPU.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+Padding = tuple[tuple[int, int], tuple[int, int]]
+DIMENSIONS = ("NHWC", "HWIO", "NHWC")
+
+
+def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
+    """TF/flax "SAME" padding of one axis: total = max((ceil(n/s)-1)s + k - n, 0), before = p//2.
+
+    For stride 2 on even sizes this is asymmetric (5x5 -> (1, 2), 3x3 -> (0, 1)), unlike
+    PyTorch's symmetric `padding=k//2`.
+    """
+    out = -(-size // stride)
+    total = max((out - 1) * stride + kernel - size, 0)
+    return total // 2, total - total // 2
+
+
+def _conv(x, w, stride, padding, lhs_dilation=(1, 1), rhs_dilation=(1, 1)):
+    return lax.conv_general_dilated(
+        x,
+        w,
+        window_strides=(stride, stride),
+        padding=padding,
+        lhs_dilation=lhs_dilation,
+        rhs_dilation=rhs_dilation,
+        dimension_numbers=DIMENSIONS,
+    )
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def conv2d(x: jax.Array, w: jax.Array, stride: int, padding: Padding) -> jax.Array:
+    """Cross-correlation `[B, H, W, C] * [kh, kw, C, O] -> [B, Ho, Wo, O]` with explicit padding.
+
+    `padding` is `((top, bottom), (left, right))`. Gradients equal autodiff's exactly; see the
+    module docstring for why they are written by hand.
+    """
+    return _conv(x, w, stride, padding)
+
+
+def _conv2d_fwd(x, w, stride, padding):
+    return _conv(x, w, stride, padding), (x, w)
+
+
+def _conv2d_bwd(stride, padding, residuals, g):
+    x, w = residuals
+    kh, kw = w.shape[:2]
+    (pt, pb), (pl, pr) = padding
+    xp = jnp.pad(x, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
+    _, hp, wp, _ = xp.shape
+    _, ho, wo, _ = g.shape
+    # dw[a, b, c, o] = sum_{n, i, j} xp[n, s*i + a, s*j + b, c] * g[n, i, j, o]: a VALID conv with
+    # channels as batch, batch as features and g as an rhs-dilated kernel.
+    dw = _conv(
+        xp.transpose(3, 1, 2, 0),
+        g.transpose(1, 2, 0, 3),
+        1,
+        ((0, 0), (0, 0)),
+        rhs_dilation=(stride, stride),
+    )
+    dw = dw[:, :kh, :kw, :].transpose(1, 2, 0, 3)
+    # dx: correlate the lhs-dilated cotangent with the flipped, in/out-swapped kernel, then crop
+    # away the forward padding.
+    extra_h = hp - (stride * (ho - 1) + kh)
+    extra_w = wp - (stride * (wo - 1) + kw)
+    dxp = _conv(
+        g,
+        jnp.flip(w, (0, 1)).transpose(0, 1, 3, 2),
+        1,
+        ((kh - 1, kh - 1 + extra_h), (kw - 1, kw - 1 + extra_w)),
+        lhs_dilation=(stride, stride),
+    )
+    dx = dxp[:, pt : pt + x.shape[1], pl : pl + x.shape[2], :]
+    return dx, dw
+
+
+conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
+
+
+def glorot_uniform(key: jax.Array, shape: tuple[int, ...], fan_in: int, fan_out: int) -> jax.Array:
+    limit = math.sqrt(6.0 / (fan_in + fan_out))
+    return jax.random.uniform(key, shape, jnp.float32, -limit, limit)
+
+
+def init_conv(
+    key: jax.Array, kernel: int, in_channels: int, out_channels: int, bias: bool = True
+) -> dict:
+    """Params of a `kernel x kernel` convolution: `{"kernel": [k, k, I, O], "bias": [O]}`."""
+    receptive = kernel * kernel
+    params = {
+        "kernel": glorot_uniform(
+            key,
+            (kernel, kernel, in_channels, out_channels),
+            receptive * in_channels,
+            receptive * out_channels,
+        )
+    }
+    if bias:
+        params["bias"] = jnp.zeros((out_channels,), jnp.float32)
+    return params
+
+
+def conv(params: dict, x: jax.Array, stride: int = 1) -> jax.Array:
+    """TF "SAME" convolution `[B, H, W, I] -> [B, ceil(H/s), ceil(W/s), O]` (+ bias if present)."""
+    kh, kw = params["kernel"].shape[:2]
+    padding = (same_padding(x.shape[1], kh, stride), same_padding(x.shape[2], kw, stride))
+    y = conv2d(x, params["kernel"], stride, padding)
+    if "bias" in params:
+        y = y + params["bias"]
+    return y
+
+
+def conv_transpose2x(params: dict, x: jax.Array) -> jax.Array:
+    """3x3 stride-2 "SAME" transposed convolution `[B, H, W, I] -> [B, 2H, 2W, O]`.
+
+    Same function as TF `conv2d_transpose` and `lax.conv_transpose(..., "SAME",
+    transpose_kernel=True)`: out[2i + a, 2j + b] += x[i, j] @ kernel[a, b] for a, b in 0..2,
+    cropped to 2H x 2W. `params["kernel"]` is `[3, 3, I, O]` (PyTorch's ConvTranspose2d weight
+    `[I, O, 3, 3]` transposed by (2, 3, 0, 1), no flip).
+
+    Written as four stride-1 phase convolutions: even output rows take taps a = 2 (from row i-1)
+    and a = 0 (row i), odd rows take a = 1; likewise for columns. The outputs interleave by reshape.
+    """
+    w = params["kernel"]
+    taps = {0: jnp.stack([w[2], w[0]]), 1: w[1:2]}  # per phase: kernel rows, by input offset -1, 0
+    pads = {0: (1, 0), 1: (0, 0)}
+    phases = []
+    for row in (0, 1):
+        row_taps = taps[row]
+        cols = []
+        for col in (0, 1):
+            kernel = row_taps[:, [2, 0]] if col == 0 else row_taps[:, 1:2]
+            cols.append(conv2d(x, kernel, 1, (pads[row], pads[col])))
+        phases.append(jnp.stack(cols, axis=3))
+    b, h, wd, _ = x.shape
+    y = jnp.stack(phases, axis=2).reshape(b, 2 * h, 2 * wd, w.shape[-1])
+    if "bias" in params:
+        y = y + params["bias"]
+    return y
+
+
+def init_layer_norm(channels: int) -> dict:
+    """Per-channel scale (ones) and bias (zeros), as TF `layer_norm(begin_params_axis=-1)`."""
+    return {
+        "scale": jnp.ones((channels,), jnp.float32),
+        "bias": jnp.zeros((channels,), jnp.float32),
+    }
+
+
+def layer_norm(params: dict, x: jax.Array, epsilon: float) -> jax.Array:
+    """Normalise `[B, H, W, C]` over (H, W, C) jointly per sample; scale and bias are `[C]`."""
+    mean = jnp.mean(x, axis=(1, 2, 3), keepdims=True)
+    variance = jnp.mean(jnp.square(x - mean), axis=(1, 2, 3), keepdims=True)
+    return (x - mean) * lax.rsqrt(variance + epsilon) * params["scale"] + params["bias"]
+
+
+def init_conv_lstm(key: jax.Array, in_channels: int, channels: int, kernel: int = 5) -> dict:
+    """ConvLSTM params: a gate conv over concat([x, h]) -> 4C (order i, j, f, o), a LayerNorm."""
+    return {
+        "gates": init_conv(key, kernel, in_channels + channels, 4 * channels),
+        "norm": init_layer_norm(channels),
+    }
+
+
+def conv_lstm_zero_state(batch: int, height: int, width: int, channels: int):
+    """The (c, h) state `([B, H, W, C], [B, H, W, C])` a sequence starts from."""
+    zeros = jnp.zeros((batch, height, width, channels), jnp.float32)
+    return zeros, zeros
+
+
+def conv_lstm(params: dict, x: jax.Array, state, epsilon: float, forget_bias: float = 1.0):
+    """One ConvLSTM step (Finn et al.'s `basic_conv_lstm_cell`).
+
+    x `[B, H, W, I]`, state (c, h) `[B, H, W, C]`. Gates i, j, f, o from a 5x5 SAME conv of
+    concat([x, h]); c' = c sigmoid(f + 1) + sigmoid(i) tanh(j), h' = tanh(c') sigmoid(o).
+    Returns (LayerNorm(h'), (c', h')): the recurrent h stays un-normalised.
+    """
+    c, h = state
+    gates = conv(params["gates"], jnp.concatenate([x, h], axis=-1))
+    i, j, f, o = jnp.split(gates, 4, axis=-1)
+    c_new = c * jax.nn.sigmoid(f + forget_bias) + jax.nn.sigmoid(i) * jnp.tanh(j)
+    h_new = jnp.tanh(c_new) * jax.nn.sigmoid(o)
+    return layer_norm(params["norm"], h_new, epsilon), (c_new, h_new)
+
+
+def init_dense(key: jax.Array, in_features: int, out_features: int) -> dict:
+    return {
+        "kernel": glorot_uniform(key, (in_features, out_features), in_features, out_features),
+        "bias": jnp.zeros((out_features,), jnp.float32),
+    }
+
+
+def dense(params: dict, x: jax.Array) -> jax.Array:
+    """`[B, I] -> [B, O]`."""
+    return jnp.einsum("bi,io->bo", x, params["kernel"]) + params["bias"]
+
+
+def shifted_windows(x: jax.Array, kernel: int) -> jax.Array:
+    """Zero-padded "SAME" neighbourhoods `[B, H, W, C] -> [B, H, W, k*k, C]`.
+
+    Entry `[b, y, x, dy*k + dx, c]` is `x[b, y + dy - k//2, x + dx - k//2, c]` (0 outside), the
+    operand of a cross-correlation written as an einsum.
+    """
+    r = kernel // 2
+    _, h, w, _ = x.shape
+    xp = jnp.pad(x, ((0, 0), (r, r), (r, r), (0, 0)))
+    return jnp.stack(
+        [xp[:, dy : dy + h, dx : dx + w, :] for dy in range(kernel) for dx in range(kernel)],
+        axis=3,
+    )
+
+
+def init_cbam(key: jax.Array, channels: int, reduction: int = 16, spatial_kernel: int = 7) -> dict:
+    """CBAM params: a shared channel MLP C -> C/r -> C (biased) and a k x k 2 -> 1 spatial conv."""
+    hidden = max(1, channels // reduction)
+    k1, k2, k3 = jax.random.split(key, 3)
+    return {
+        "channel_mlp1": init_dense(k1, channels, hidden),
+        "channel_mlp2": init_dense(k2, hidden, channels),
+        "spatial": init_conv(k3, spatial_kernel, 2, 1),
+    }
+
+
+def cbam(params: dict, x: jax.Array) -> jax.Array:
+    """Convolutional block attention (Woo et al. 2018) on `[B, H, W, C]`, BN-free.
+
+    Channel gate Mc = sigmoid(MLP(avgpool x) + MLP(maxpool x)); x' = Mc * x. Spatial gate
+    Ms = sigmoid(conv7x7([mean_c x', max_c x']) + b); out = Ms * x'. BN-free so training and
+    evaluation compute the same function; the spatial conv is an einsum over shifted windows.
+    """
+    w1, b1 = params["channel_mlp1"]["kernel"], params["channel_mlp1"]["bias"]
+    w2, b2 = params["channel_mlp2"]["kernel"], params["channel_mlp2"]["bias"]
+    pooled = jnp.stack([jnp.mean(x, axis=(1, 2)), jnp.max(x, axis=(1, 2))])  # [2, B, C]
+    hidden = jax.nn.relu(jnp.einsum("pbc,ch->pbh", pooled, w1) + b1)
+    logits = jnp.einsum("pbh,hc->bc", hidden, w2) + 2 * b2
+    x = x * jax.nn.sigmoid(logits)[:, None, None, :]
+
+    spatial_kernel = params["spatial"]["kernel"]  # [k, k, 2, 1]
+    k = spatial_kernel.shape[0]
+    descriptors = jnp.stack([jnp.mean(x, axis=-1), jnp.max(x, axis=-1)], axis=-1)  # [B, H, W, 2]
+    windows = shifted_windows(descriptors, k)  # [B, H, W, k*k, 2]
+    weights = spatial_kernel.reshape(k * k, 2)
+    gate = jnp.einsum("bhwkc,kc->bhw", windows, weights) + params["spatial"]["bias"][0]
+    return x * jax.nn.sigmoid(gate)[..., None]
