@@ -1,0 +1,173 @@
+"""The synthetic physics does what docs/data-format.md claims each sense carries (data.md 3.4).
+
+Every check recomputes its quantity from the generated images or actions with its own code, and
+compares it with the generator's ground truth (state.csv columns) or a threshold.
+"""
+
+import cv2
+import numpy as np
+import pytest
+
+from vtjax.data import synth, synth_physics, synth_vision
+
+SIZE, FRAMES = 32, 20
+CLOSE = {"contact": {"gap_mm": 1.0}, "motion": {"start_delay_frames": 0}}  # contact early
+
+
+def tactile_score(frames: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Per-frame 99th percentile of the 3x3-averaged |frame - reference| ([T] float)."""
+    diff = frames.astype(np.float32) - ref.astype(np.float32)
+    smooth = np.stack([cv2.blur(d, (3, 3)) for d in diff])
+    return np.percentile(np.abs(smooth).max(-1).reshape(len(frames), -1), 99, axis=1)
+
+
+def auc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Probability that a positive outscores a negative (ties count half), by direct comparison."""
+    pos, neg = scores[labels], scores[~labels]
+    wins = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
+    return wins / (len(pos) * len(neg))
+
+
+def probe_features(frames: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """|frame - ref| averaged over channels, area-downsampled to 8x8, normalised to sum 1."""
+    diff = np.abs(frames.astype(np.float32) - ref.astype(np.float32)).mean(-1)
+    small = np.stack([cv2.resize(d, (8, 8), interpolation=cv2.INTER_AREA) for d in diff])
+    small = small.reshape(len(frames), -1)
+    return small / np.maximum(small.sum(1, keepdims=True), 1e-6)
+
+
+def probe_r2(x: np.ndarray, y: np.ndarray, groups: np.ndarray, lam: float) -> float:
+    """Held-out R^2 of a ridge-regression probe, 4 folds that keep each trial in one fold."""
+    pred = np.empty_like(y)
+    for fold in range(4):
+        test = groups % 4 == fold
+        mu, sd = x[~test].mean(0), x[~test].std(0) + 1e-9
+        z = np.c_[(x - mu) / sd, np.ones(len(x))]
+        a = z[~test]
+        w = np.linalg.solve(a.T @ a + lam * len(a) * np.eye(a.shape[1]), a.T @ y[~test])
+        pred[test] = z[test] @ w
+    return 1.0 - ((y - pred) ** 2).sum() / ((y - y.mean()) ** 2).sum()
+
+
+@pytest.fixture(scope="module")
+def mixed_trials():
+    """Eight default-parameter trials: screws and balls, all four push directions."""
+    plan = synth.trial_plan("mixed", 8, seed=3)
+    return [
+        synth.generate_trial(i, *p, seed=3, size=SIZE, frames=FRAMES) for i, p in enumerate(plan)
+    ]
+
+
+def test_contact_is_detectable_from_the_tactile_difference(mixed_trials):
+    scores = np.concatenate([tactile_score(t["tactile"], t["tactile_ref"]) for t in mixed_trials])
+    labels = np.concatenate([t["state"]["contact"] > 0 for t in mixed_trials])
+    assert 0.2 < labels.mean() < 0.9  # both classes are well represented
+    assert auc(scores, labels) > 0.95
+
+
+def test_lateral_offset_is_in_touch_not_in_vision_on_x_pushes():
+    kinds = ("ball_small", "ball_medium", "ball_large")
+    trials = [
+        synth.generate_trial(i, kinds[i % 3], "x", (-1) ** i, 5, SIZE, 16, overrides=CLOSE)
+        for i in range(12)
+    ]
+    x_t, x_v, y, groups = [], [], [], []
+    for i, t in enumerate(trials):
+        c = t["state"]["contact"] > 0
+        x_t.append(probe_features(t["tactile"][c], t["tactile_ref"]))
+        x_v.append(probe_features(t["vision"][c], t["vision"][0]))
+        y.append(t["state"]["contact_u_mm"][c])
+        groups.append(np.full(c.sum(), i))
+    x_t, x_v, y, groups = map(np.concatenate, (x_t, x_v, y, groups))
+    assert y.std() > 2.0  # offsets really vary (mm)
+    assert probe_r2(x_t, y, groups, lam=0.1) > 0.8
+    for lam in (0.1, 1.0, 10.0):  # no regularisation lets vision find it
+        assert probe_r2(x_v, y, groups, lam) < 0.3
+
+
+def object_pixels(params, kin, k) -> int:
+    """Pixels that change when the object is removed from frame k (independent of the ID buffer)."""
+    camera = synth_vision.make_camera(params["camera"], SIZE)
+    rays = camera.rays()
+    light = synth_vision.light_direction(params["camera"])
+    static = synth_vision.static_scene(camera, rays, params, light)
+    images = []
+    for with_object in (True, False):
+        prims = synth_vision.scene_prims(params, kin, k, with_object)
+        color, _ = synth_vision.render_frame(camera, rays, static, prims, params, kin, k, light)
+        images.append(color)
+    return int(np.count_nonzero(np.abs(images[0] - images[1]).max(-1) > 1e-4))
+
+
+def test_object_is_hidden_behind_the_finger_on_plus_y_pushes():
+    hidden, seen = [], []
+    for i in range(6):
+        kind = ("screw", "ball_medium")[i % 2]
+        for direction, out in ((1, hidden), (-1, seen)):
+            params, sim, kin, _ = synth.simulate_trial(
+                i, kind, "y", direction, 7, FRAMES, 20.0, CLOSE
+            )
+            frames = np.flatnonzero(sim["contact"])[::4]
+            out.extend(object_pixels(params, kin, k) for k in frames)
+            trial = synth.generate_trial(i, kind, "y", direction, 7, SIZE, FRAMES, overrides=CLOSE)
+            visible = trial["state"]["visible_frac"][sim["contact"]]
+            if direction > 0:
+                assert np.mean(visible < 0.2) >= 0.4
+            else:
+                assert np.mean(visible > 0.8) >= 0.8
+    # Seen from the images: removing the object changes far fewer pixels behind the finger.
+    assert np.median(hidden) < 0.2 * np.median(seen)
+
+
+def finger_speed(actions: np.ndarray, fps: float) -> np.ndarray:
+    """[T-1] horizontal TCP speed from consecutive positions in the actions."""
+    return np.linalg.norm(np.diff(actions[:, :2], axis=0), axis=1) * fps
+
+
+def test_finger_speed_changes_after_the_context_window():
+    changed, with_event = 0, 0
+    for i in range(100):
+        axis, direction = synth_physics.DIRECTIONS[i % 4]
+        params, sim, kin, _ = synth.simulate_trial(i, "screw", axis, direction, 11)
+        speed = finger_speed(kin["actions"], 20.0)
+        late = speed[synth_physics.FIRST_CHANGE_FRAME :]
+        reference = speed[synth_physics.FIRST_CHANGE_FRAME - 1]
+        changed += np.abs(late - reference).max() > 0.2 * max(reference, 0.01)
+        change = params["motion"]["change"]
+        if change is not None:
+            with_event += 1
+            assert change["frame"] >= synth_physics.FIRST_CHANGE_FRAME
+            before = speed[change["frame"] - 2]  # the step that ends a frame before the change
+            after = speed[change["frame"] + 1 :]
+            if change["kind"] != "speed_up" and before > 0.01:
+                assert after.min() < 0.9 * before  # slowed, stopped or paused
+    assert changed >= 50
+    assert 30 <= with_event <= 70
+
+
+def test_balls_separate_from_the_finger():
+    separated = 0
+    example = None
+    for i in range(60):
+        kind = ("ball_small", "ball_medium", "ball_large")[i % 3]
+        axis, direction = synth_physics.DIRECTIONS[i % 4]
+        _, sim, _, _ = synth.simulate_trial(i, kind, axis, direction, 13)
+        c = sim["contact"]
+        lost = np.flatnonzero(c[:-1] & ~c[1:])
+        if len(lost):
+            separated += 1
+            if example is None and lost[0] + 4 < len(c) and not c[lost[0] + 1 : lost[0] + 4].any():
+                example = (i, kind, axis, direction, lost[0] + 1)
+    assert separated >= 18  # at least 30 % of ball trials
+    assert example is not None
+    i, kind, axis, direction, free = example
+    trial = synth.generate_trial(i, kind, axis, direction, 13, SIZE, 40)
+    score = tactile_score(trial["tactile"], trial["tactile_ref"])
+    contact = trial["state"]["contact"] > 0
+    # After separation the tactile image is back at its no-contact level ...
+    assert score[free : free + 3].max() < np.percentile(score[contact], 10)
+    # ... while the ball still rolls on (it moved after losing the finger).
+    moved = np.hypot(
+        *(trial["state"][c][free + 2] - trial["state"][c][free] for c in ("obj_x", "obj_y"))
+    )
+    assert moved > 1e-3
