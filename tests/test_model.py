@@ -52,7 +52,8 @@ def default_setup():
 
 
 def test_scanned_rollout_equals_python_loop_outputs_and_gradients(default_setup):
-    config, params, batch = default_setup
+    config, params, _ = default_setup
+    batch = make_batch(2, steps=4)  # three steps: the unrolled oracle's gradient compiles slowly
     scanned = model.jit_rollout(params, config, batch, context_frames=2)
     looped = loop_rollout(params, config, batch, 2)
     np.testing.assert_allclose(scanned, looped, atol=1e-5)

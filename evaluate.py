@@ -1,0 +1,69 @@
+"""Evaluate a trained run, or predict a recorded trial without its future frames.
+
+    python evaluate.py --workdir runs/quickstart [--split test] [--occlude]
+    python evaluate.py predict --workdir runs/quickstart --trial TRIAL_DIR --out OUT
+
+Exit status: 0 done, 2 missing checkpoint, bad config or bad data, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from vtjax import config as config_lib
+from vtjax import data, evaluation
+
+
+def parse_evaluate(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description="Score the best checkpoint of a run.")
+    parser.add_argument("--workdir", required=True, help="run directory written by train.py")
+    parser.add_argument("--split", choices=("train", "val", "test"), help="default: eval.split")
+    parser.add_argument(
+        "--occlude",
+        action="store_true",
+        help="occlude the contact box of every vision input frame and report errors inside and "
+        "outside the box (writes WORKDIR/eval-occluded/ for a run trained without occlusion)",
+    )
+    parser.add_argument(
+        "--out", help="output folder (default WORKDIR/eval/, WORKDIR/eval-SPLIT/ for other splits)"
+    )
+    return parser.parse_args(argv)
+
+
+def parse_predict(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="evaluate.py predict",
+        description="Predict a recorded trial from its first frame, its condition frames and "
+        "its actions; writes OUT/pred_XXX.png and OUT/prediction.gif.",
+    )
+    parser.add_argument("--workdir", required=True, help="run directory written by train.py")
+    parser.add_argument("--trial", required=True, help="a trial folder in the dataset format")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--steps", type=int, help="frames to predict (default: to the end)")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        if argv[:1] == ["predict"]:
+            args = parse_predict(argv[1:])
+            predictions = evaluation.predict(args.workdir, args.trial, args.out, steps=args.steps)
+            print(f"wrote {len(predictions)} predicted frames to {args.out}/")
+        else:
+            args = parse_evaluate(argv)
+            evaluation.evaluate(
+                args.workdir, split=args.split, occlude=args.occlude or None, out=args.out
+            )
+    except (FileNotFoundError, config_lib.ConfigError, data.DataError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,142 @@
+"""Experiment configs: every file loads, the paper's experiments are all there, errors are clear."""
+
+import json
+import pathlib
+
+import pytest
+
+import train as train_cli
+from vtjax import config as config_lib
+from vtjax.config import ConfigError
+
+CONFIGS = pathlib.Path(__file__).resolve().parent.parent / "configs"
+FILES = sorted(p for p in CONFIGS.rglob("*.json"))
+
+
+def load(path: pathlib.Path, *overrides: str) -> config_lib.Config:
+    return config_lib.load(path, list(overrides))
+
+
+@pytest.mark.parametrize("path", FILES, ids=lambda p: str(p.relative_to(CONFIGS)))
+def test_every_config_file_loads_and_round_trips(path):
+    config = load(path)
+    assert config_lib.from_dict(config_lib.to_dict(config)) == config
+    hash(config)  # usable as a static jit argument
+
+
+def experiments() -> dict[str, config_lib.Config]:
+    return {
+        str(p.relative_to(CONFIGS).with_suffix("")): load(p)
+        for p in FILES
+        if not p.name.startswith("_")
+    }
+
+
+def test_the_paper_experiments_are_all_present():
+    found = experiments()
+    cpu = {n: c for n, c in found.items() if not n.startswith("paper/")}
+    paper = {n: c for n, c in found.items() if n.startswith("paper/")}
+    senses = {
+        (c.model.target, c.model.condition != "none", c.model.use_action)
+        for c in cpu.values()
+        if not c.data.occlude
+    }
+    # vision and tactile prediction, each with and without the other sense and the action
+    assert senses == {(t, s, a) for t in ("vision", "tactile") for s in (0, 1) for a in (0, 1)}
+    assert {c.model.fusion for c in cpu.values()} == {"concat", "conv", "convlstm_cbam"}
+    assert {c.train.context_frames for c in cpu.values()} == {1, 2, 3, 4, 5}
+    occluded = [c for c in cpu.values() if c.data.occlude]
+    assert {c.model.condition for c in occluded} == {"tactile", "none"}
+    assert all(not c.model.use_action for c in occluded)  # the paper drops actions there
+    assert {c.data.image_size for n, c in cpu.items() if n != "quickstart"} == {64}
+    assert {c.data.image_size for c in paper.values()} == {256}
+    # every CPU experiment has its paper-scale twin with the same model choices
+    for name, config in paper.items():
+        twin = cpu[name.removeprefix("paper/")]
+        assert config.model == twin.model and config.train == twin.train
+    assert "quickstart" in found
+
+
+def test_file_name_with_or_without_extension():
+    assert load(CONFIGS / "quickstart") == load(CONFIGS / "quickstart.json")
+    assert config_lib.load("quickstart") == load(CONFIGS / "quickstart.json")
+
+
+def test_overrides_reach_the_named_fields():
+    config = load(
+        CONFIGS / "quickstart.json",
+        "train.steps=7",
+        "train.batch_size=4",
+        "train.seed=3",
+        "train.checkpoint_every=2",
+        "train.eval_every=5",
+        "data.root=/some/where",
+        "data.image_size=48",
+    )
+    t, d = config.train, config.data
+    assert (t.steps, t.batch_size, t.seed, t.checkpoint_every, t.eval_every) == (7, 4, 3, 2, 5)
+    assert (d.root, d.image_size) == ("/some/where", 48)
+
+
+def test_unknown_key_lists_the_valid_ones():
+    with pytest.raises(ConfigError) as err:
+        load(CONFIGS / "quickstart.json", "train.stepz=5")
+    message = str(err.value)
+    assert "train.stepz" in message and "steps" in message and "batch_size" in message
+
+
+def test_unknown_section_and_bad_override_syntax():
+    with pytest.raises(ConfigError, match="unknown section 'optim'.*data, model, train, eval"):
+        load(CONFIGS / "quickstart.json", "optim.lr=1")
+    with pytest.raises(ConfigError, match="section.key=value"):
+        load(CONFIGS / "quickstart.json", "steps=5")
+
+
+def test_unknown_key_in_a_file(tmp_path):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps({"base": str(CONFIGS / "quickstart.json"), "model": {"widht": 1}}))
+    with pytest.raises(ConfigError, match=r"model\.widht.*valid keys in 'model'.*width"):
+        load(path)
+
+
+@pytest.mark.parametrize(
+    ("override", "expected"),
+    [
+        ("train.steps=ten", "train.steps: expected an integer"),
+        ("train.steps=1.5", "train.steps: expected an integer"),
+        ("data.occlude=1", "data.occlude: expected true or false"),
+        ("model.width=wide", "model.width: expected a number"),
+        ("data.split_ratio=[1,2]", "data.split_ratio: expected 3 values"),
+    ],
+)
+def test_wrong_types_say_what_was_expected(override, expected):
+    with pytest.raises(ConfigError, match=expected.replace(".", r"\.")):
+        load(CONFIGS / "quickstart.json", override)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "expected"),
+    [
+        (["model.target=vision", "model.condition=vision"], "condition must be the other sense"),
+        (
+            ["model.target=tactile", "model.condition=none", "data.occlude=true"],
+            "occludes vision frames, but the model uses no vision",
+        ),
+        (["train.context_frames=15"], "must be in 1..data.seq_len-1"),
+        (["data.image_size=60"], "multiple of 8"),
+        (["model.fusion=attention"], "choose one of"),
+    ],
+)
+def test_invalid_combinations_are_explained(overrides, expected):
+    with pytest.raises(ConfigError, match=expected):
+        load(CONFIGS / "quickstart.json", *overrides)
+
+
+def test_train_cli_reports_config_errors_without_a_traceback(tmp_path, capsys):
+    code = train_cli.main(
+        ["--config", "configs/quickstart", "--workdir", str(tmp_path / "run"), "--set", "x.y=1"]
+    )
+    assert code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "unknown section 'x'" in err
+    assert not (tmp_path / "run").exists()  # nothing is created for a bad config

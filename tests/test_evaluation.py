@@ -1,0 +1,234 @@
+"""Evaluation end to end (train -> checkpoint -> evaluate), baselines and region scores
+against independent computations, and prediction without future frames."""
+
+import csv
+import json
+import pathlib
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from _run_helpers import ROOT, load_cli, overrides
+from PIL import Image
+from skimage.metrics import structural_similarity
+
+from vtjax import checkpoint, data, evaluation, model
+from vtjax import config as config_lib
+
+STEPS = 5  # seq_len 6 of the test config
+FILES = ("metrics.json", "per_step.csv", "per_step.png", "samples.png")
+
+
+def skimage_ssim(x, y, full=False):
+    return structural_similarity(
+        x,
+        y,
+        gaussian_weights=True,
+        sigma=1.5,
+        use_sample_covariance=False,
+        data_range=1.0,
+        channel_axis=-1,
+        full=full,
+    )
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> pathlib.Path:
+    synthetic = tmp_path_factory.getbasetemp() / "synthetic"
+    run = tmp_path_factory.mktemp("e2e") / "run"
+    settings = overrides(synthetic, train__steps=4, train__eval_every=2, train__checkpoint_every=2)
+    args = ["--config", str(ROOT / "configs" / "quickstart"), "--workdir", str(run)]
+    assert load_cli("train").main([*args, "--set", *settings]) == 0
+    return run
+
+
+@pytest.fixture(scope="module")
+def evaluated(trained) -> tuple[pathlib.Path, dict]:
+    assert load_cli("evaluate").main(["--workdir", str(trained)]) == 0
+    out = trained / "eval"
+    return out, json.loads((out / "metrics.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def run_meta(trained) -> dict:
+    with checkpoint.Checkpoints(trained) as checkpoints:
+        return checkpoints.meta("best")
+
+
+def test_evaluate_writes_every_file_with_finite_numbers(evaluated):
+    out, report = evaluated
+    for name in FILES:
+        assert (out / name).stat().st_size > 0, name
+    for method in ("model", "copy_last_frame", "shuffled_action"):
+        for score in ("mae", "ssim", "psnr"):
+            values = report[method][score]
+            assert len(values) == STEPS and np.all(np.isfinite(values)), (method, score)
+            assert report[method][f"{score}_mean"] == pytest.approx(np.mean(values))
+    for key in ("scale", "window", "data_range", "mae", "ssim", "psnr", "copy_last_frame"):
+        assert key in report["definitions"]
+    assert report["definitions"]["data_range"] == 1.0
+    gifs = sorted(out.glob("sample*.gif"))
+    assert len(gifs) == 2  # eval.num_samples
+    with Image.open(gifs[0]) as gif:
+        assert gif.n_frames == STEPS
+    with Image.open(out / "samples.png") as image:
+        assert image.size[0] > 100 and image.size[1] > 100
+    with (out / "per_step.csv").open() as file:
+        table = list(csv.DictReader(file))
+    assert [int(r["step"]) for r in table] == list(range(1, STEPS + 1))
+    np.testing.assert_allclose(
+        [float(r["model_mae"]) for r in table], report["model"]["mae"], rtol=1e-5
+    )
+
+
+def test_the_printed_table_compares_model_and_copy_last_frame(trained, capsys):
+    assert load_cli("evaluate").main(["--workdir", str(trained), "--out", str(trained / "x")]) == 0
+    printed = capsys.readouterr().out
+    for method in ("model", "copy_last_frame", "shuffled_action"):
+        assert method in printed
+    assert "copy_last_frame on MAE" in printed
+
+
+def split_windows(meta: dict, split: str = "test"):
+    """Every window of the split as float64 numpy: yields (trial, start, vision [T, H, W, 3])."""
+    dataset = data.load_dataset(meta["data_root"], 32)
+    config = config_lib.from_dict(meta["config"])
+    length, stride = config.data.seq_len, config.data.stride
+    for name in meta["splits"][split]:
+        trial = dataset.trials[name]
+        for start in range(0, trial.n_frames - length + 1, stride):
+            window = trial.vision[start : start + length].astype(np.float64) / 255.0
+            yield trial, start, window
+
+
+def test_copy_last_frame_equals_an_independent_computation(evaluated, run_meta):
+    _, report = evaluated
+    mae, ssim, psnr = [], [], []
+    for _, _, window in split_windows(run_meta):
+        first = window[0]  # one context frame: the copy is frame 0
+        mae.append([np.abs(window[k] - first).mean() for k in range(1, STEPS + 1)])
+        ssim.append([skimage_ssim(first, window[k]) for k in range(1, STEPS + 1)])
+        mse = [max(np.square(window[k] - first).mean(), 1e-10) for k in range(1, STEPS + 1)]
+        psnr.append(10 * np.log10(1.0 / np.array(mse)))
+    assert report["windows"] == len(mae)
+    copy = report["copy_last_frame"]
+    np.testing.assert_allclose(copy["mae"], np.mean(mae, axis=0), rtol=1e-5)
+    np.testing.assert_allclose(copy["ssim"], np.mean(ssim, axis=0), atol=1e-4)
+    np.testing.assert_allclose(copy["psnr"], np.mean(psnr, axis=0), rtol=1e-4)
+
+
+def test_model_scores_equal_a_direct_rollout_of_the_best_checkpoint(evaluated, trained, run_meta):
+    _, report = evaluated
+    params, config, _, kind = evaluation.restore_run(trained)
+    assert kind == "best"
+    stats = data.ActionStats.from_dict(run_meta["action_stats"])
+    windows = list(split_windows(run_meta))
+    vision = np.stack([w for _, _, w in windows]).astype(np.float32)
+    tactile = np.stack(
+        [t.tactile[s : s + config.data.seq_len] / 255.0 for t, s, _ in windows]
+    ).astype(np.float32)
+    actions = np.stack(
+        [
+            data.normalize_actions(t.actions[s : s + config.data.seq_len], stats)
+            for t, s, _ in windows
+        ]
+    )
+    batch = {"vision": vision, "tactile": tactile, "action": actions}
+    prediction = np.asarray(model.jit_rollout(params, config, batch, context_frames=1))
+    expected = np.abs(prediction - vision[:, 1:]).mean(axis=(0, 2, 3, 4))
+    np.testing.assert_allclose(report["model"]["mae"], expected, rtol=1e-4)
+
+
+def test_occluded_evaluation_adds_inside_and_outside_scores(trained, run_meta):
+    assert load_cli("evaluate").main(["--workdir", str(trained), "--occlude"]) == 0
+    report = json.loads((trained / "eval-occluded" / "metrics.json").read_text())
+    assert report["occluded"] is True
+    for method in ("model", "copy_last_frame", "shuffled_action"):
+        for name in ("mae_inside", "mae_outside", "ssim_inside", "psnr_outside"):
+            assert len(report[method][name]) == STEPS
+
+    # copy-last-frame MAE inside each frame's contact box, computed here from the boxes; the
+    # copied frame 0 is the occluded one the model sees
+    def box(trial, frame):
+        y0, x0, y1, x1 = trial.contact_box[frame]
+        rows = slice(int(np.floor(y0 * 32)), int(np.ceil(y1 * 32)))
+        return rows, slice(int(np.floor(x0 * 32)), int(np.ceil(x1 * 32)))
+
+    inside = [[] for _ in range(STEPS)]
+    for trial, start, window in split_windows(run_meta):
+        seen = window[0].copy()
+        seen[box(trial, start)] = 0.0
+        for k in range(1, STEPS + 1):
+            error = np.abs(window[k] - seen)[box(trial, start + k)]
+            if error.size:
+                inside[k - 1].append(error.mean())
+    expected = [np.mean(v) if v else None for v in inside]
+    reported = report["copy_last_frame"]["mae_inside"]
+    assert any(v is not None for v in expected)
+    for got, want in zip(reported, expected, strict=True):
+        assert (got is None) == (want is None)
+        if want is not None:
+            assert got == pytest.approx(want, rel=1e-5)
+
+
+def test_region_scores_against_numpy_and_skimage():
+    rng = np.random.default_rng(0)
+    truth = rng.random((1, 1, 24, 24, 3)).astype(np.float32)
+    prediction = np.clip(truth + 0.1 * rng.standard_normal(truth.shape), 0, 1).astype(np.float32)
+    mask = np.zeros((1, 1, 24, 24, 1), np.float32)
+    mask[..., 4:16, 6:20, :] = 1
+    scores = jax.device_get(evaluation.region_scores(prediction, truth, mask))
+    error = np.abs(prediction - truth)[0, 0]
+    inside = mask[0, 0, ..., 0] > 0
+    assert scores["mae_inside"][0, 0] == pytest.approx(error[inside].mean(), rel=1e-5)
+    assert scores["mae_outside"][0, 0] == pytest.approx(error[~inside].mean(), rel=1e-5)
+    mse = np.square(prediction - truth)[0, 0][inside].mean()
+    assert scores["psnr_inside"][0, 0] == pytest.approx(10 * np.log10(1 / mse), rel=1e-5)
+    _, ssim_full = skimage_ssim(prediction[0, 0].astype(np.float64), truth[0, 0], full=True)
+    valid = ssim_full[5:-5, 5:-5]  # positions whose whole window fits
+    centre = inside[5:-5, 5:-5]
+    assert scores["ssim_inside"][0, 0] == pytest.approx(valid[centre].mean(), abs=1e-4)
+    assert scores["ssim_outside"][0, 0] == pytest.approx(valid[~centre].mean(), abs=1e-4)
+
+
+def test_shuffled_actions_permute_each_sequence_in_time():
+    actions = jnp.arange(2 * 9 * 3, dtype=jnp.float32).reshape(2, 9, 3)
+    shuffled = np.asarray(evaluation.shuffle_actions(actions, jax.random.PRNGKey(0)))
+    for original, permuted in zip(np.asarray(actions), shuffled, strict=True):
+        assert sorted(map(tuple, permuted)) == sorted(map(tuple, original))  # whole rows move
+        assert not np.array_equal(permuted, original)
+
+
+def test_copy_last_frame_repeats_the_last_context_frame():
+    frames = jnp.arange(6, dtype=jnp.float32).reshape(1, 6, 1, 1, 1)
+    copied = np.asarray(evaluation.copy_last_frame(frames, context_frames=3)).ravel()
+    np.testing.assert_array_equal(copied, [0, 1, 2, 2, 2])  # predicts frames 1..5
+
+
+def test_predict_reads_no_future_frame(trained, run_meta, tmp_path):
+    name = run_meta["splits"]["test"][0]
+    source = pathlib.Path(run_meta["data_root"])
+    copy = tmp_path / "dataset"
+    copy.mkdir()
+    shutil.copy(source / "dataset.json", copy / "dataset.json")
+    shutil.copytree(source / name, copy / name)
+    frames = sorted((copy / name / "vision").iterdir())
+    rng = np.random.default_rng(0)
+    for path in frames[1:]:  # every vision frame after the first becomes noise
+        shape = np.asarray(Image.open(path)).shape
+        Image.fromarray(rng.integers(0, 256, shape, dtype=np.uint8)).save(path)
+    args = ["predict", "--workdir", str(trained), "--trial", str(source / name)]
+    assert load_cli("evaluate").main([*args, "--out", str(tmp_path / "clean")]) == 0
+    clean = np.stack(
+        [np.asarray(Image.open(p)) for p in sorted((tmp_path / "clean").glob("pred_*.png"))]
+    )
+    noisy = evaluation.predict(trained, copy / name, tmp_path / "noisy")
+    np.testing.assert_array_equal(clean, (noisy * 255 + 0.5).astype(np.uint8))
+    assert noisy.shape == (len(frames) - 1, 32, 32, 3)
+    pngs = sorted((tmp_path / "clean").glob("pred_*.png"))
+    assert len(pngs) == len(frames) - 1 and pngs[0].name == "pred_001.png"
+    with Image.open(tmp_path / "clean" / "prediction.gif") as gif:
+        assert gif.n_frames == len(frames) - 1
+    assert np.all(np.isfinite(noisy)) and noisy.min() >= 0 and noisy.max() <= 1

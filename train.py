@@ -1,0 +1,58 @@
+"""Train one experiment; resumes automatically when the run directory holds a checkpoint.
+
+    python train.py --config configs/quickstart --workdir runs/quickstart
+    python train.py --config configs/vision_tactile_action --workdir runs/vta --set train.steps=500
+
+Exit status: 0 done, 1 non-finite loss, 2 bad config/run directory/data, 130 interrupted (saved).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from vtjax import config as config_lib
+from vtjax import data, training
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--config", required=True, help="configs/NAME (with or without .json)")
+    parser.add_argument("--workdir", required=True, help="run directory (created if missing)")
+    parser.add_argument(
+        "--set",
+        action="extend",
+        nargs="+",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override config fields, e.g. --set train.steps=100 train.batch_size=4",
+    )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start afresh in a used --workdir: its old contents move to WORKDIR.old-N",
+    )
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        config = config_lib.load(args.config, args.set)
+        result = training.train(config, args.workdir, overwrite=args.overwrite)
+    except (config_lib.ConfigError, training.RunDirError, data.DataError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except training.NonFiniteLoss as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    if result.status == "interrupted":
+        return 130
+    best = "n/a" if result.best_val_mae is None else f"{result.best_val_mae:.4f}"
+    print(f"trained to step {result.step}; best validation MAE {best}")
+    print(f"next: python evaluate.py --workdir {args.workdir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,72 @@
+"""The train state: what one optimisation step reads and writes, and what a checkpoint holds."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax
+import jax
+import jax.numpy as jnp
+import optax
+
+from vtjax import model
+from vtjax.config import Config
+
+
+@flax.struct.dataclass
+class TrainState:
+    """`step` counts the updates applied so far (int32 scalar); `rng` is the run's base PRNG key
+    (raw uint32[2]); the key of update `step` is `fold_in(rng, step)`, so no key is threaded
+    through the loop and resuming at any step reproduces the same randomness."""
+
+    step: jax.Array
+    params: Any
+    opt_state: Any
+    rng: jax.Array
+
+
+def optimizer(config: Config) -> optax.GradientTransformation:
+    """Adam with a constant learning rate (model-spec A3; the paper uses 1e-3)."""
+    return optax.adam(config.train.learning_rate)
+
+
+def init_state(config: Config) -> TrainState:
+    """Fresh parameters and optimiser state from `train.seed`."""
+    root = jax.random.PRNGKey(config.train.seed)
+    init_key, rng = jax.random.split(root)
+    params = model.init_params(config, init_key)
+    state = TrainState(
+        step=jnp.zeros((), jnp.int32),
+        params=params,
+        opt_state=optimizer(config).init(params),
+        rng=rng,
+    )
+    # Committed to the device like the arrays Orbax restores: jit caches by committedness, so
+    # a fresh and a resumed run then share one compiled step.
+    return jax.device_put(state, jax.devices()[0])
+
+
+def abstract_state(config: Config) -> TrainState:
+    """Shapes and dtypes of `init_state(config)`, computed without allocating anything."""
+    return jax.eval_shape(lambda: init_state(config))
+
+
+def compile_key(config: Config) -> Config:
+    """`config` with the fields that no compiled function reads (run length, seed, logging and
+    checkpoint cadence, name, evaluation sizes) reset, so runs that differ only in
+    those share compiled code, e.g. a run and its resumption with a larger `train.steps`."""
+    train = dataclasses.replace(
+        config.train,
+        steps=0,
+        seed=0,
+        log_every=1,
+        eval_every=1,
+        eval_batches=1,
+        checkpoint_every=1,
+        max_to_keep=1,
+    )
+    evaluation = dataclasses.replace(
+        config.eval, split="test", batch_size=1, num_samples=1, error_thresholds=()
+    )
+    return dataclasses.replace(config, name="", train=train, eval=evaluation)
