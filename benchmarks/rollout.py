@@ -4,9 +4,10 @@
 
 For each case (64x64 batch 8, 256x256 batch 1; 15-frame windows, 4 context frames) it prints the
 compile time and the forward+backward time of the scanned rollout and of the unrolled one, the
-achieved GFLOP/s against a float32 matmul peak measured in the same process, the compile time of
-the scanned rollout at several sequence lengths (it should stay flat), and the peak resident
-memory. Each case runs in its own subprocess so its peak memory is its own.
+achieved GFLOP/s against a float32 matmul peak measured in the same process (before and after
+the case; the larger counts), the compile time of the scanned rollout at several sequence
+lengths (it should stay flat), and the peak resident memory. Each case runs in its own
+subprocess so its peak memory is its own.
 FLOPs are XLA's cost analysis of the unrolled program (the scanned one counts its body once).
 """
 
@@ -88,7 +89,7 @@ def time_step(compiled, args, repeats: int) -> float:
 
 def run_case(size: int, width: float, repeats: int) -> dict:
     batch = CASES[size]
-    peak = matmul_peak_gflops()
+    peak_before = matmul_peak_gflops()
     scan_fn, scan_args, compile_s, _ = compile_step(size, batch, width, 15, False)
     scan_step_s = time_step(scan_fn, scan_args, repeats)
     del scan_fn
@@ -99,6 +100,8 @@ def run_case(size: int, width: float, repeats: int) -> dict:
         str(t): round(compile_step(size, batch, width, t, False)[2], 2) for t in (8, 30)
     }
     compile_by_length["15"] = round(compile_s, 2)
+    # The peak is measured before and after: on a shared machine the larger one is the truer.
+    peak = max(peak_before, matmul_peak_gflops())
     gflops = flops / scan_step_s / 1e9
     return {
         "size": size,
