@@ -309,7 +309,7 @@ def write_run(
     fine-tunes it (with a fresh Adam state). `action_stats` are those the model was trained with;
     without them they are fitted on the train split, as a new training run would.
     """
-    from vtjax import __version__, checkpoint, data, evaluation, training
+    from vtjax import checkpoint, data, evaluation, training
     from vtjax import state as state_lib
 
     workdir = pathlib.Path(workdir)
@@ -331,18 +331,8 @@ def write_run(
         opt_state=state_lib.optimizer(config).init(params),
         rng=rng,
     )
-    # The keys training.py writes (see vtjax.training), plus where the weights came from.
     meta = {
-        "step": step,
-        "config": config_lib.to_dict(config),
-        "data_root": str(pathlib.Path(root).resolve()),
-        "splits": {k: list(v) for k, v in splits.items()},
-        "action_stats": stats.to_dict(),
-        "iterator": None,
-        "rng": np.asarray(state.rng).tolist(),
-        "best_val_mae": None,
-        "val": None,
-        "vtjax_version": __version__,
+        **training.run_meta(config, root, splits, stats, step, None, state.rng, None, None),
         "converted_from": source,
     }
     with checkpoint.Checkpoints(workdir, config.train.max_to_keep) as checkpoints:

@@ -261,6 +261,33 @@ def _every(step: int, interval: int, last: int) -> bool:
 # The loop
 
 
+def run_meta(
+    config: Config,
+    root,
+    splits: dict,
+    stats: data.ActionStats,
+    step: int,
+    iterator_position: Any,
+    rng,
+    best_val_mae: float | None,
+    val: dict | None,
+) -> dict:
+    """The JSON metadata stored beside every checkpoint of a run (what resume and evaluation
+    read back)."""
+    return {
+        "step": step,
+        "config": config_lib.to_dict(config),
+        "data_root": str(pathlib.Path(root).resolve()),
+        "splits": {k: list(v) for k, v in splits.items()},
+        "action_stats": stats.to_dict(),
+        "iterator": iterator_position,
+        "rng": np.asarray(rng).tolist(),
+        "best_val_mae": best_val_mae,
+        "val": val,
+        "vtjax_version": _version(),
+    }
+
+
 def train(config: Config, workdir: str | pathlib.Path, *, overwrite: bool = False) -> TrainResult:
     """Trains `config` in `workdir` (resuming when it holds a checkpoint); see the module doc."""
     workdir = pathlib.Path(workdir)
@@ -311,18 +338,7 @@ def _run(config, workdir, root, dataset, checkpoints) -> TrainResult:
     )
 
     def meta(step: int, position: Any, val: dict | None) -> dict:
-        return {
-            "step": step,
-            "config": config_lib.to_dict(config),
-            "data_root": str(pathlib.Path(root).resolve()),
-            "splits": {k: list(v) for k, v in splits.items()},
-            "action_stats": stats.to_dict(),
-            "iterator": position,
-            "rng": np.asarray(state.rng).tolist(),
-            "best_val_mae": best,
-            "val": val,
-            "vtjax_version": _version(),
-        }
+        return run_meta(config, root, splits, stats, step, position, state.rng, best, val)
 
     step_fn = make_train_step(config)
     log = MetricsLog(workdir / "metrics.jsonl", resumed)
