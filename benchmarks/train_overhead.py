@@ -41,9 +41,7 @@ def loop_seconds_per_step(config, workdir: pathlib.Path, skip: int) -> float:
 
 
 def train_iterator(config):
-    dataset = data.load_dataset(
-        evaluation.dataset_root(config), config.data.image_size, config.data.skip_defective
-    )
+    dataset = evaluation.load_data(config, evaluation.dataset_root(config))
     splits = training.split(config, dataset)
     stats = data.action_stats(dataset, splits["train"])
     iterator = data.WindowIterator(
