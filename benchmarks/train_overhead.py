@@ -1,4 +1,4 @@
-"""How much the training loop costs beyond the jitted step itself (issue bar: <= 5 % at 64x64).
+"""How much the training loop costs beyond the jitted step itself (the goal: <= 5 % at 64x64).
 
     python benchmarks/train_overhead.py [--config configs/vision_tactile_action] [--steps 30]
         [--set model.width=0.25 ...]

@@ -1,4 +1,4 @@
-"""The synthetic physics does what docs/data-format.md claims each sense carries (data.md 3.4).
+"""The synthetic physics does what docs/data-format.md claims each sense carries.
 
 Every check recomputes its quantity from the generated images or actions with its own code, and
 compares it with the generator's ground truth (state.csv columns) or a threshold.

@@ -8,7 +8,7 @@ background).
 `apply_kernels` is the reference form, a per-sample depthwise convolution vmapped over the batch.
 `apply_kernels_shifted` is an exact rewrite as k*k shifted slices weighted by the kernel taps; it
 is the one the rollout uses, because on XLA CPU its gradient is several times faster than the
-grouped convolution that the vmapped form lowers to (jax-notes §0.3).
+grouped convolution that the vmapped form lowers to (docs/model.md, "Speed-driven forms").
 """
 
 from __future__ import annotations

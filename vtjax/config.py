@@ -54,7 +54,7 @@ class DataConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    """Architecture (model-spec A1, A2). One code path serves every ablation through these fields.
+    """Architecture (docs/model.md). One code path serves every ablation through these fields.
 
     `width` multiplies every channel count (1.0 is the paper model; 0.25 a small CPU model).
     `action_offset` = 1 feeds the action of the predicted frame t+1 at step t.
@@ -78,7 +78,7 @@ class ModelConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Optimisation, teacher forcing (model-spec A3), logging and checkpoint cadence."""
+    """Optimisation, teacher forcing (docs/model.md), logging and checkpoint cadence."""
 
     steps: int = 2000
     batch_size: int = 8

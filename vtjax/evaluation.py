@@ -1,6 +1,6 @@
 """Evaluation protocol, baselines, reports and prediction without future frames.
 
-Protocol (model-spec A3, A4): every window of the split is rolled out with only its first
+Protocol (docs/model.md, "Evaluation"): every window of the split is rolled out with only its first
 `eval.context_frames` frames (1 by default, as in the paper) given as ground truth; the other
 frames are the model's own predictions. Each predicted step k = 1..T-1 is scored with MAE, SSIM
 and PSNR (`vtjax.metrics`), averaged over windows, and the per-step values are averaged again

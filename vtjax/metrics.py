@@ -1,4 +1,4 @@
-"""Frame metrics (model-spec A4): MAE, SSIM and PSNR on `[..., H, W, C]` images in [0, 1].
+"""Frame metrics: MAE, SSIM and PSNR on `[..., H, W, C]` images in [0, 1].
 
 Every function reduces only the last three axes, so one call on predictions `[B, T-1, H, W, C]`
 gives per-sample, per-step scores `[B, T-1]`; averaging over axis 0 gives the per-step curves of

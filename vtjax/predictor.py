@@ -1,4 +1,4 @@
-"""The per-step multimodal CDNA predictor (model-spec A2): one time step, pure functions.
+"""The per-step multimodal CDNA predictor: one time step, pure functions.
 
 At step t the model sees the previous target frame x_t (ground truth or its own prediction), the
 condition frame at t (the other sense, always ground truth) and the action of the predicted frame

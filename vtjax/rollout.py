@@ -1,4 +1,4 @@
-"""Multi-step rollout with context-frame teacher forcing, and the training loss (model-spec A3).
+"""Multi-step rollout with context-frame teacher forcing, and the training loss.
 
 A window of T frames gives T-1 predictions. `lax.scan` runs the per-step predictor over
 t = 0..T-2 with every ConvLSTM state in the carry. The input frame at step t is ground truth for

@@ -27,7 +27,7 @@ class TrainState:
 
 
 def optimizer(config: Config) -> optax.GradientTransformation:
-    """Adam with a constant learning rate (model-spec A3; the paper uses 1e-3)."""
+    """Adam with a constant learning rate (the paper uses 1e-3)."""
     return optax.adam(config.train.learning_rate)
 
 

@@ -4,7 +4,7 @@
     predictions = model(frames, condition, actions, context_frames=4)   # [B, T-1, 3, H, W]
     value = vtjax.torch_ref.loss(model, vtjax.torch_ref.to_torch_batch(batch), context_frames=4)
 
-The same architecture as `vtjax.predictor` (model-spec A2), written with standard torch layers
+The same architecture as `vtjax.predictor` (docs/model.md), written with standard torch layers
 in channels-first layout. Where TensorFlow semantics differ from torch defaults the layers say so:
 stride-2 "SAME" convolutions pad asymmetrically (`Conv2dSame`), the 3x3/2 transposed convolution
 places its taps as TF's `conv2d_transpose` does (`ConvTranspose2dSame`), and LayerNorm normalises
