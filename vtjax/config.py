@@ -21,6 +21,7 @@ CONDITIONS = ("none", *MODALITIES)
 FUSIONS = ("concat", "conv", "convlstm_cbam")
 SCHEDULES = ("none", "finn")
 SYNTH_OBJECTS = ("screw", "ball", "mixed")
+COMPUTE_DTYPES = ("float32", "bfloat16")
 
 
 class ConfigError(ValueError):
@@ -58,6 +59,8 @@ class ModelConfig:
 
     `width` multiplies every channel count (1.0 is the paper model; 0.25 a small CPU model).
     `action_offset` = 1 feeds the action of the predicted frame t+1 at step t.
+    `compute_dtype` is the dtype convolutions and matmuls compute in ("bfloat16" for mixed
+    precision); parameters, optimiser state, loss and metrics stay float32.
     """
 
     target: str = "vision"
@@ -74,11 +77,16 @@ class ModelConfig:
     layer_norm_epsilon: float = 1e-5
     unroll: bool = False
     remat: bool = False
+    compute_dtype: str = "float32"
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Optimisation, teacher forcing (docs/model.md), logging and checkpoint cadence."""
+    """Optimisation, teacher forcing (docs/model.md), logging and checkpoint cadence.
+
+    `batch_size` is the global batch over all devices; `devices` = 0 trains on every device of
+    the run, N on the first N.
+    """
 
     steps: int = 2000
     batch_size: int = 8
@@ -93,6 +101,7 @@ class TrainConfig:
     eval_batches: int = 8
     checkpoint_every: int = 500
     max_to_keep: int = 2
+    devices: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -157,6 +166,10 @@ def validate(config: Config) -> None:
     _fail(m.cbam_reduction >= 1, "model.cbam_reduction must be >= 1")
     _fail(m.layer_norm_epsilon > 0, "model.layer_norm_epsilon must be > 0")
     _fail(
+        m.compute_dtype in COMPUTE_DTYPES,
+        f"model.compute_dtype={m.compute_dtype!r}: choose one of {COMPUTE_DTYPES}",
+    )
+    _fail(
         d.image_size >= 8 and d.image_size % 8 == 0,
         f"data.image_size={d.image_size}: must be a multiple of 8 (three stride-2 encoder stages)",
     )
@@ -204,6 +217,7 @@ def validate(config: Config) -> None:
     )
     for field in ("log_every", "eval_every", "checkpoint_every", "eval_batches", "max_to_keep"):
         _fail(getattr(t, field) >= 1, f"train.{field} must be >= 1")
+    _fail(t.devices >= 0, "train.devices must be >= 0 (0 uses every device of the run)")
     _fail(e.split in ("train", "val", "test"), f"eval.split={e.split!r}: choose train, val or test")
     _fail(
         1 <= e.context_frames <= d.seq_len - 1,
