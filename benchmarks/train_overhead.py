@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 from vtjax import config as config_lib  # noqa: E402
-from vtjax import data, evaluation, training
+from vtjax import data, evaluation, train_step, training  # noqa: E402
 from vtjax import state as state_lib  # noqa: E402
 
 
@@ -65,7 +65,7 @@ def host_seconds_per_step(config, repeats: int = 20) -> float:
     outputs = {"loss": jax.numpy.float32(0), "finite": jax.numpy.bool_(True)}
     start = time.perf_counter()
     for i in range(repeats):
-        batch = training.train_batch(config, iterator.batch_at(0, i % len(iterator)))
+        batch = train_step.train_batch(config, iterator.batch_at(0, i % len(iterator)))
         jax.block_until_ready(jax.device_put(batch))
         jax.device_get(outputs)
         json.dumps(row)
@@ -74,8 +74,8 @@ def host_seconds_per_step(config, repeats: int = 20) -> float:
 
 def bare_seconds_per_step(config, steps: int) -> float:
     iterator = train_iterator(config)
-    batch = jax.device_put(training.train_batch(config, next(iterator.batches())))
-    step = training.make_train_step(config)
+    batch = jax.device_put(train_step.train_batch(config, next(iterator.batches())))
+    step = train_step.make_train_step(config)
     state = state_lib.init_state(config)
     state, out = step(state, batch)
     jax.block_until_ready(out)

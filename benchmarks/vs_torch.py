@@ -5,7 +5,7 @@
 The same config (the paper model: vision target, tactile condition, action, ConvLSTM + CBAM
 fusion, width 1.0, 15-frame windows, 4 context frames), the same weights and the same batch, in
 one process, at 64x64 batch 8 and 256x256 batch 1. For each it times:
-- a training step: rollout, loss, backward and Adam (JAX: `vtjax.training.make_train_step`, the
+- a training step: rollout, loss, backward and Adam (JAX: `vtjax.train_step.make_train_step`, the
   step train.py runs; PyTorch: eager, then with `torch.compile` of the per-step call where it
   works on this machine; `--no-compile` skips it, as its first call compiles for minutes);
 - the latency of one single-sample rollout (14 predictions from one ground-truth frame, no
@@ -34,7 +34,7 @@ import torch
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 from vtjax import config as config_lib  # noqa: E402
-from vtjax import convert, model, torch_ref, training  # noqa: E402
+from vtjax import convert, model, torch_ref, train_step  # noqa: E402
 from vtjax import state as state_lib  # noqa: E402
 
 FULL_CASES = {64: 8, 256: 1}  # image size -> batch
@@ -81,7 +81,7 @@ def timed(fn, repeats: int) -> tuple[float, float]:
 
 def jax_train_step(config, params, batch):
     """A blocking `() -> None` running one vtjax training step, and its compile seconds."""
-    step = training.make_train_step(config)
+    step = train_step.make_train_step(config)
     _, rng = jax.random.split(jax.random.PRNGKey(0))
     state = state_lib.TrainState(
         step=jnp.zeros((), jnp.int32),

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from _run_helpers import ROOT, load_cli, overrides, rows, tiny_config
 
-from vtjax import checkpoint, data, training
+from vtjax import checkpoint, data, train_step, training
 from vtjax import config as config_lib
 
 # 4 windows per trial, 16 in the train split: 4 steps per epoch, so 6-step runs cross an epoch
@@ -75,7 +75,7 @@ def test_a_run_logs_validates_and_keeps_latest_and_best(uninterrupted, synthetic
     assert data.ActionStats.from_dict(meta["action_stats"]).mean.shape == (6,)
     assert meta["iterator"] == {"epoch": 1, "position": 2}
     # one compiled step served every update
-    assert training.make_train_step(run_config)._cache_size() == 1
+    assert train_step.make_train_step(run_config)._cache_size() == 1
 
 
 def test_resuming_a_shorter_run_reproduces_the_uninterrupted_one(
@@ -92,7 +92,7 @@ def test_resuming_a_shorter_run_reproduces_the_uninterrupted_one(
     assert_same_params(second.state.params, full.state.params)
     assert_same_params(second.state.opt_state, full.state.opt_state)
     # the restored state hit the step compiled for the fresh one
-    assert training.make_train_step(config(synthetic))._cache_size() == 1
+    assert train_step.make_train_step(config(synthetic))._cache_size() == 1
 
 
 def test_ctrl_c_saves_and_the_rerun_continues_identically(
