@@ -78,3 +78,40 @@ def test_metrics_work_under_jit_with_the_same_values():
     jitted = jax.jit(lambda a, b: (metrics.mae(a, b), metrics.ssim(a, b), metrics.psnr(a, b)))
     for e, j in zip(eager, jitted(x, y), strict=True):
         np.testing.assert_allclose(e, np.asarray(j), rtol=1e-6)
+
+
+def test_moving_region_mae_equals_a_direct_loop():
+    rng = np.random.default_rng(3)
+    frames = np.full((2, 5, 16, 16, 3), 0.5, np.float32)
+    frames += rng.uniform(-3 / 255, 3 / 255, frames.shape).astype(np.float32)  # still: noise
+    frames[0, 2:, 4:8, 5:9, 1] += 0.2  # a patch that changes in one channel
+    frames[1, 4, 10:12, :, :] -= 0.1
+    prediction = rng.random((2, 4, 16, 16, 3)).astype(np.float32)
+    mask = np.asarray(metrics.moving_mask(jnp.asarray(frames)))
+    ours = np.asarray(metrics.masked_mae(prediction, frames[:, 1:], mask))
+    for b in range(2):
+        moving = np.zeros((16, 16), bool)
+        for i in range(16):
+            for j in range(16):
+                change = max(
+                    abs(float(frames[b, t, i, j, c]) - float(frames[b, 0, i, j, c]))
+                    for t in range(5)
+                    for c in range(3)
+                )
+                moving[i, j] = change > 8 / 255
+        assert moving.sum() == (16 if b == 0 else 32)
+        np.testing.assert_array_equal(mask[b, 0, :, :, 0], moving.astype(np.float32))
+        for k in range(4):
+            errors = [
+                abs(float(prediction[b, k, i, j, c]) - float(frames[b, k + 1, i, j, c]))
+                for i in range(16)
+                for j in range(16)
+                for c in range(3)
+                if moving[i, j]
+            ]
+            assert ours[b, k] == pytest.approx(np.mean(errors), rel=1e-5)
+
+
+def test_masked_mae_of_an_empty_mask_is_zero():
+    x = jnp.ones((3, 8, 8, 3))
+    assert np.all(np.asarray(metrics.masked_mae(x, 0 * x, jnp.zeros((3, 8, 8, 1)))) == 0.0)

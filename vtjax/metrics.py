@@ -26,6 +26,11 @@ DATA_RANGE = 1.0
 # MSE floor for PSNR: a frame predicted exactly (copy-last-frame on a static scene) would give
 # an infinite PSNR and make every mean infinite; the floor caps PSNR at 100 dB.
 MSE_FLOOR = 1e-10
+# A pixel is "moving" in a window when its ground truth departs from the window's first frame by
+# more than this in some channel at some step: 8 of 255 grey levels, above the synthetic data's
+# per-frame noise and LED flicker at every size (docs/experiments.md) and below the contrast of the
+# finger and object edges.
+MOVING_THRESHOLD = 8.0 / 255.0
 
 DEFINITIONS = {
     "scale": "pixel values in [0, 1] (uint8 / 255); RGB channels",
@@ -41,6 +46,11 @@ DEFINITIONS = {
     "(PSNR <= 100 dB)",
     "window": f"SSIM window {SSIM_WINDOW}x{SSIM_WINDOW}, Gaussian sigma {SSIM_SIGMA}",
     "data_range": DATA_RANGE,
+    "moving_mask": f"pixel (i, j) of a window of ground-truth frames x_0..x_{{T-1}} is moving "
+    f"when max over t and channels of |x_t(i, j) - x_0(i, j)| > {MOVING_THRESHOLD:.6f} "
+    "(8/255); one mask per window, the same for every step",
+    "mae_moving": "mean |x - x_hat| over the moving pixels (all channels) of one frame; windows "
+    "with no moving pixel are left out of the means",
 }
 
 
@@ -109,3 +119,20 @@ def ssim_map(prediction: jax.Array, target: jax.Array) -> jax.Array:
 def ssim(prediction: jax.Array, target: jax.Array) -> jax.Array:
     """Mean SSIM per image (per channel, then over channels): `[..., H, W, C]` → `[...]`."""
     return jnp.mean(ssim_map(prediction, target), axis=(-3, -2, -1))
+
+
+def moving_mask(frames: jax.Array, threshold: float = MOVING_THRESHOLD) -> jax.Array:
+    """Pixels whose ground truth changes over a window: `[..., T, H, W, C]` → `[..., 1, H, W, 1]`
+    (1.0 moving, 0.0 still), broadcastable against the `[..., T-1, H, W, C]` predictions."""
+    change = jnp.abs(frames - frames[..., :1, :, :, :])
+    moving = jnp.max(change, axis=(-4, -1), keepdims=True) > threshold
+    return moving[..., :1, :, :, :].astype(jnp.float32)
+
+
+def masked_mae(prediction: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
+    """MAE over the pixels where `mask` `[..., H, W, 1]` is 1: `[..., H, W, C]` → `[...]`;
+    0.0 where the mask is empty (pair it with `jnp.any(mask)` to leave those out)."""
+    mask = jnp.broadcast_to(mask, prediction.shape[:-1] + (1,))
+    pixels = jnp.sum(mask, axis=(-3, -2, -1)) * prediction.shape[-1]
+    error = jnp.sum(jnp.abs(prediction - target) * mask, axis=(-3, -2, -1))
+    return error / jnp.maximum(pixels, 1.0)

@@ -26,7 +26,7 @@ from .format import FORMAT_VERSION, DataError
 from .pipeline import PAPER_SPLIT, split_counts, split_names
 
 GENERATOR = "vtjax-synth"
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: per-frame noise scaled to the output size
 # Object mixes: the paper's subset (screws), balls only, and its full 250-trial set.
 OBJECT_MIXES = {
     "screw": {"screw": 1},

@@ -177,13 +177,22 @@ def shade(h: np.ndarray, gain: float) -> np.ndarray:
     return out
 
 
+def noise_at_size(noise: float, size: int) -> float:
+    """Per-pixel noise std of an image of `size` px, `noise` being the std at 256 px.
+
+    Smaller frames are area-downsampled captures: averaging (256 / size)^2 independent pixels
+    divides the std by 256 / size, so a 32-px frame carries an eighth of the 256-px noise.
+    """
+    return noise * min(1.0, size / 256)
+
+
 def finish(img: np.ndarray, noise: float, rng: np.random.Generator) -> np.ndarray:
-    """Sensor blur and per-frame noise, then clip to uint8 [S, S, 3]."""
+    """Sensor blur and per-frame noise (`noise` = std at 256 px), then clip to uint8 [S, S, 3]."""
     size = img.shape[0]
     sigma = SENSOR_BLUR_PX_256 * size / 256
     if sigma >= 0.3:
         img = cv2.GaussianBlur(img, (0, 0), sigma)
-    img = img + noise * rng.standard_normal(img.shape, dtype=np.float32)
+    img = img + noise_at_size(noise, size) * rng.standard_normal(img.shape, dtype=np.float32)
     return np.clip(img + 0.5, 0, 255).astype(np.uint8)
 
 

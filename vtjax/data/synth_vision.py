@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from .synth_physics import BODY_HALF, GEL_H_MM, GEL_W_MM, MOUNT_HALF, WRIST_RADIUS
-from .synth_tactile import ball_rotation, ball_texture
+from .synth_tactile import ball_rotation, ball_texture, noise_at_size
 
 AMBIENT, DIFFUSE, SHADOW = 0.35, 0.7, 0.4
 WALL_Y = 0.40
@@ -391,11 +391,13 @@ def contact_box(camera: Camera, params: dict, kin: dict, k: int) -> list[float]:
 
 
 def finish(color: np.ndarray, camera: Camera, cam: dict, rng: np.random.Generator) -> np.ndarray:
-    """Exposure, white balance, downsample to the output size, lens blur, noise -> uint8 RGB."""
+    """Exposure, white balance, downsample to the output size, lens blur, noise (`cam["noise"]`
+    is the std at 256 px) -> uint8 RGB."""
     gain = cam["exposure"] * np.asarray(cam["white_balance"], dtype=np.float32)
     img = color * gain * 255.0
     if camera.n != camera.size:
         img = cv2.resize(img, (camera.size, camera.size), interpolation=cv2.INTER_AREA)
     img = cv2.GaussianBlur(img, (0, 0), 0.5)
-    img = img + cam["noise"] * rng.standard_normal(img.shape, dtype=np.float32)
+    noise = noise_at_size(cam["noise"], camera.size)
+    img = img + noise * rng.standard_normal(img.shape, dtype=np.float32)
     return np.clip(img + 0.5, 0, 255).astype(np.uint8)

@@ -1,0 +1,161 @@
+"""Intervals over test trials and seeds, paired differences between configs, verdict rules.
+
+The unit of evidence is a *test trial*: the windows cut from one trial overlap and share its
+object, push and speed profile, so they are not independent samples. A score is first reduced to
+one number per (seed, trial) (the mean over that trial's windows and predicted steps), giving an
+array `[S, N]` for S seeds (independent trainings) and N test trials (the same trials for every
+seed and config of a suite).
+
+Intervals are percentile bootstraps that resample both sources of variation at once: trials with
+replacement (N of N) and seeds with replacement (S of S), independently (a crossed bootstrap);
+each resample's statistic is the mean over the drawn (seed, trial) cells. A paired difference
+between configs A and B draws *one* set of trials for both (the pairing: the same test trials)
+and seeds independently for each (their trainings are independent). The resamples use a fixed
+seed, so a report is reproducible.
+
+Verdicts on a paired improvement d of A over B (positive = A better, in the metric's units) with
+interval [lo, hi] and a margin m >= 0 (a fraction of B's mean score, default 5 %):
+
+- "better":           reproduced if lo > 0;   contradicted if hi < 0;  else inconclusive.
+- "at_least_as_good": reproduced if lo > -m;  contradicted if hi < -m; else inconclusive.
+- "no_better":        reproduced if hi < m;   contradicted if lo > m;  else inconclusive.
+
+A finding of several comparisons is reproduced when all are, contradicted when any is, and
+inconclusive otherwise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+LEVEL = 0.95
+RESAMPLES = 4000
+RESAMPLE_SEED = 0
+MARGIN = 0.05
+EXPECTATIONS = ("better", "at_least_as_good", "no_better")
+VERDICTS = ("reproduced", "contradicted", "inconclusive")
+METHOD = (
+    "percentile bootstrap, {resamples} resamples (seed {seed}), crossed over test trials and "
+    "seeds: each resample draws N of the N test trials and S of the S seeds with replacement and "
+    "takes the mean over the drawn (seed, trial) cells; a paired difference draws the same trials "
+    "for both configs and seeds independently; scores per (seed, trial) are the mean over the "
+    "trial's windows and predicted steps"
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Interval:
+    """A point estimate with its bootstrap interval and the sizes behind it."""
+
+    mean: float
+    low: float
+    high: float
+    seeds: int
+    trials: int
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _as_cells(scores) -> np.ndarray:
+    """`[S, N]` float array of per-(seed, trial) scores; a 1-D input is one seed."""
+    cells = np.asarray(scores, dtype=np.float64)
+    if cells.ndim == 1:
+        cells = cells[None]
+    if cells.ndim != 2 or cells.size == 0:
+        raise ValueError(f"scores must be [seeds, trials] and non-empty, got shape {cells.shape}")
+    if not np.all(np.isfinite(cells)):
+        raise ValueError("scores contain NaN or infinite values")
+    return cells
+
+
+def _draws(rng: np.random.Generator, count: int, resamples: int) -> np.ndarray:
+    """`[resamples, count]` indices drawn with replacement from range(count)."""
+    return rng.integers(0, count, size=(resamples, count))
+
+
+def resampled_means(cells: np.ndarray, trials: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """Mean of `cells` `[S, N]` over each resample's drawn seeds `[R, S]` and trials `[R, N]`:
+    `[R]`. The mean over a crossed draw is the mean over drawn seeds of the per-seed means over
+    the drawn trials."""
+    per_seed = np.take_along_axis(cells[None], trials[:, None, :], axis=2).mean(axis=2)  # [R, S]
+    return np.take_along_axis(per_seed, seeds, axis=1).mean(axis=1)
+
+
+def _bounds(values: np.ndarray, level: float) -> tuple[float, float]:
+    tail = (1.0 - level) / 2.0
+    low, high = np.quantile(values, [tail, 1.0 - tail])
+    return float(low), float(high)
+
+
+def interval(
+    scores, *, level: float = LEVEL, resamples: int = RESAMPLES, seed: int = RESAMPLE_SEED
+) -> Interval:
+    """Mean of per-(seed, trial) `scores` `[S, N]` with its crossed-bootstrap interval."""
+    cells = _as_cells(scores)
+    rng = np.random.default_rng(seed)
+    trials = _draws(rng, cells.shape[1], resamples)
+    seeds = _draws(rng, cells.shape[0], resamples)
+    low, high = _bounds(resampled_means(cells, trials, seeds), level)
+    return Interval(float(cells.mean()), low, high, cells.shape[0], cells.shape[1])
+
+
+def improvement(
+    a,
+    b,
+    *,
+    higher_is_better: bool = False,
+    relative: bool = False,
+    level: float = LEVEL,
+    resamples: int = RESAMPLES,
+    seed: int = RESAMPLE_SEED,
+) -> Interval:
+    """How much config A improves on config B, scored on the same N test trials.
+
+    `a` `[Sa, N]`, `b` `[Sb, N]`. The improvement is mean(b) - mean(a) for a lower-is-better
+    score (mean(a) - mean(b) when `higher_is_better`); with `relative` it is divided by mean(b)
+    (so 0.3 = A's error is 30 % below B's). Trials are drawn once per resample for both, seeds
+    independently. `seeds` in the result is min(Sa, Sb).
+    """
+    a, b = _as_cells(a), _as_cells(b)
+    if a.shape[1] != b.shape[1]:
+        raise ValueError(
+            f"paired scores need the same test trials: {a.shape[1]} trials against {b.shape[1]}"
+        )
+    rng = np.random.default_rng(seed)
+    trials = _draws(rng, a.shape[1], resamples)
+    seeds_a = _draws(rng, a.shape[0], resamples)
+    seeds_b = _draws(rng, b.shape[0], resamples)
+
+    def gain(mean_a, mean_b):
+        difference = mean_a - mean_b if higher_is_better else mean_b - mean_a
+        return difference / mean_b if relative else difference
+
+    draws = gain(resampled_means(a, trials, seeds_a), resampled_means(b, trials, seeds_b))
+    low, high = _bounds(draws, level)
+    point = float(gain(a.mean(), b.mean()))
+    return Interval(point, low, high, min(a.shape[0], b.shape[0]), a.shape[1])
+
+
+def verdict(expect: str, low: float, high: float, margin: float = 0.0) -> str:
+    """The verdict on an improvement interval [low, high] of A over B (module docstring)."""
+    rules = {  # expectation -> (reproduced when, contradicted when)
+        "better": (low > 0, high < 0),
+        "at_least_as_good": (low > -margin, high < -margin),
+        "no_better": (high < margin, low > margin),
+    }
+    if expect not in rules:
+        raise ValueError(f"expect={expect!r}: choose one of {EXPECTATIONS}")
+    reproduced, contradicted = rules[expect]
+    return "reproduced" if reproduced else "contradicted" if contradicted else "inconclusive"
+
+
+def combine(verdicts: list[str]) -> str:
+    """One verdict for a finding made of several comparisons."""
+    if not verdicts:
+        return "inconclusive"
+    if "contradicted" in verdicts:
+        return "contradicted"
+    return "reproduced" if all(v == "reproduced" for v in verdicts) else "inconclusive"
