@@ -169,6 +169,10 @@ def swap_t(path: Path) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+def drop_last_line(path: Path) -> None:
+    path.write_text("\n".join(path.read_text().splitlines()[:-1]) + "\n")
+
+
 def other_size(path: Path) -> None:
     img = cv2.imread(str(path))
     cv2.imwrite(str(path), cv2.resize(img, (SIZE, SIZE - 2)))
@@ -221,6 +225,18 @@ DEFECTS = {  # name -> (damage trial folder, words the message must contain)
         ["actions.csv line 3", "column 'rx'", "'abc' is not a number"],
     ),
     "too short": (lambda t: truncate(t, 10), ["10 frames", "a window needs 15"]),
+    "action beyond float32": (
+        lambda t: rewrite_csv_line(t / "actions.csv", 5, lambda r: set_cell(r, 3, "1e39")),
+        ["actions.csv line 5 (frame 3)", "column 'y'", "1e+39", "float32"],
+    ),
+    "short actions.csv": (
+        lambda t: drop_last_line(t / "actions.csv"),
+        ["actions.csv", f"has {FRAMES - 1} rows", f"vision/ and tactile/ have {FRAMES}"],
+    ),
+    "missing last tactile frame": (
+        lambda t: (t / f"tactile/{FRAMES - 1:06d}.png").unlink(),
+        ["tactile/", f"{FRAMES - 1} frames", f"vision/ and actions.csv have {FRAMES}"],
+    ),
 }
 
 
@@ -247,6 +263,30 @@ def test_each_defect_has_its_own_message_naming_the_file(defect, one_trial, caps
     assert "trial_001" in out and "DEFECT" in out and words[0] in out
     with pytest.raises(data.DataError, match="trial_001"):
         data.load_dataset(one_trial)
+
+
+def test_a_short_stream_is_blamed_not_the_frames_of_the_others(one_trial):
+    drop_last_line(one_trial / "trial_001" / "actions.csv")
+    problems = data.validate(one_trial).trial_problems["trial_001"]
+    assert [p.where for p in problems] == ["actions.csv"], problems
+    assert f"frame {FRAMES - 1}" in problems[0].what and "rows" in problems[0].fix
+
+
+@pytest.mark.parametrize("value", ["1e39", "-4e38", "inf", "nan"])
+def test_actions_beyond_float32_are_defects_like_nan(one_trial, value):
+    """A value is sound exactly when it stays finite as the float32 the loader makes of it."""
+    rewrite_csv_line(one_trial / "trial_001" / "actions.csv", 4, lambda r: set_cell(r, 4, value))
+    problems = data.validate(one_trial).trial_problems["trial_001"]
+    with np.errstate(over="ignore"):
+        assert not np.isfinite(np.float32(float(value)))
+    assert [p.where for p in problems] == ["actions.csv line 4 (frame 2), column 'z'"], problems
+    assert "finite number" in problems[0].fix
+
+
+def test_the_largest_float32_action_is_sound(one_trial):
+    largest = repr(float(np.finfo(np.float32).max))
+    rewrite_csv_line(one_trial / "trial_001" / "actions.csv", 4, lambda r: set_cell(r, 4, largest))
+    assert data.validate(one_trial).ok
 
 
 def test_defect_messages_differ(tmp_path, dataset):

@@ -27,6 +27,8 @@ BOX_COLUMNS = ("box_y0", "box_x0", "box_y1", "box_x1")
 FPS_TOLERANCE = 0.5
 # At most this many messages of one kind per file, so a broken file does not flood the report.
 MAX_REPEATS = 3
+# Actions load as float32: a value beyond its range would become inf.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 class DataError(Exception):
@@ -330,6 +332,12 @@ def parse_csv(path: Path, trial: str) -> tuple[list[str], list[list[float]], lis
     return header, values, problems
 
 
+def finite_float32(values: np.ndarray) -> np.ndarray:
+    """True where a value is a finite float32 number: not NaN or infinite, and |x| within
+    float32's range (a larger float64 would turn into inf when the actions are loaded)."""
+    return np.isfinite(values) & (np.abs(values) <= FLOAT32_MAX)
+
+
 def check_actions(
     header: list[str], rows: list[list[float]], names: list[str], fps: float, trial: str
 ) -> tuple[np.ndarray | None, np.ndarray | None, list[Problem]]:
@@ -350,10 +358,16 @@ def check_actions(
         return f"{rel} line {row + 2} (frame {row}), column '{name}'"
 
     for name in required:
-        bad = np.flatnonzero(~np.isfinite(col[name]))[:MAX_REPEATS]
+        bad = np.flatnonzero(~finite_float32(col[name]))[:MAX_REPEATS]
         for row in bad:
-            what = f"value is {col[name][row]}"
-            problems.append(Problem(trial, at(row, name), what, "write a finite number"))
+            value = col[name][row]
+            what = f"value is {value}" + (
+                f", beyond float32's range (|x| <= {FLOAT32_MAX:.4g}): it would load as inf"
+                if np.isfinite(value)
+                else ""
+            )
+            fix = f"write a finite number within +-{FLOAT32_MAX:.4g} (values load as float32)"
+            problems.append(Problem(trial, at(row, name), what, fix))
     if problems:
         return None, None, problems
     wrong = np.flatnonzero(col["frame"] != np.arange(len(rows)))[:1]
@@ -405,27 +419,49 @@ def check_state(
     return state, box.astype(np.float32), []
 
 
-def check_lengths(
-    labels: dict[str, list[str]], meta: dict, min_frames: int, trial: str
-) -> list[Problem]:
-    """All modalities agree on the frame count; it matches n_frames if declared; a window fits.
+@dataclass(frozen=True)
+class Stream:
+    """One per-frame stream of a trial, for the length check: where it is (``"vision/"``,
+    ``"actions.csv"``), what its items are called (``"frames"``, ``"rows"``) and one label per
+    item (e.g. ``"vision/000007.png"``, ``"actions.csv line 9"``), so a message can name the
+    first item that has no partner."""
 
-    labels: modality -> one label per frame (e.g. "vision/000007.png", "actions.csv line 9"), so
-    the message can name the first frame that has no partner in another modality.
+    source: str
+    unit: str
+    labels: list[str]
+
+
+def check_lengths(streams: list[Stream], meta: dict, min_frames: int, trial: str) -> list[Problem]:
+    """All streams agree on the frame count; it matches n_frames if declared; a window fits.
+
+    When two streams agree and the third differs, the third is the one at fault: if shorter it
+    is named with its count against theirs (a short actions.csv is the actions' defect, not
+    the last frames'); if longer, its first item without a partner is named. When all three
+    differ, every stream longer than the shortest is named from its first unpartnered item.
     """
-    counts = {k: len(v) for k, v in labels.items()}
-    n = min(counts.values())
-    if len(set(counts.values())) > 1:
-        short = ", ".join(f"{k} has {v}" for k, v in counts.items())
+    counts = [len(s.labels) for s in streams]
+    if len(set(counts)) > 1:
+        agreed = [c for c in counts if counts.count(c) > 1]
+        n = agreed[0] if agreed else min(counts)
+        reference = [s for s in streams if len(s.labels) == n]
+        others = " and ".join(s.source for s in reference)
+        short = ", ".join(f"{s.source} has {len(s.labels)} {s.unit}" for s in streams)
         problems = []
-        for items in labels.values():
-            if len(items) > n:
-                more = len(items) - n - 1
-                extra = items[n] + (f" (and {more} more)" if more else "")
+        for stream in streams:
+            k = len(stream.labels)
+            if k > n:
+                more = k - n - 1
+                extra = stream.labels[n] + (f" (and {more} more)" if more else "")
                 what = f"has no partner frame in the other modalities ({short})"
                 fix = "remove the extra frame(s) or add the missing ones"
                 problems.append(Problem(trial, extra, what, fix))
+            elif k < n:
+                frames = f"frame {k}" if n - k == 1 else f"frames {k}-{n - 1}"
+                what = f"has {k} {stream.unit} but {others} have {n} (none for {frames})"
+                fix = f"add the missing {stream.unit} ({n} in all) or remove {frames} from {others}"
+                problems.append(Problem(trial, stream.source, what, fix))
         return problems
+    n = counts[0]
     problems = []
     declared = meta.get("n_frames")
     if declared is not None and n != declared:
@@ -435,7 +471,7 @@ def check_lengths(
     if n < min_frames:
         what = f"trial has {n} frames, a window needs {min_frames}"
         fix = "record longer trials or use a shorter seq_len"
-        problems.append(Problem(trial, "vision/, tactile/, actions.csv", what, fix))
+        problems.append(Problem(trial, ", ".join(s.source for s in streams), what, fix))
     return problems
 
 
@@ -478,12 +514,12 @@ def read_folder_trial(
     actions, t, problems = check_actions(header, rows, meta["action_names"], meta["fps"], name)
     if problems:
         return None, problems
-    labels = {
-        "vision": [f"vision/{f.name}" for f in vision_files],
-        "tactile": [f"tactile/{f.name}" for f in tactile_files],
-        "actions": [f"actions.csv line {i + 2}" for i in range(len(rows))],
-    }
-    problems = check_lengths(labels, meta, min_frames, name)
+    streams = [
+        Stream("vision/", "frames", [f"vision/{f.name}" for f in vision_files]),
+        Stream("tactile/", "frames", [f"tactile/{f.name}" for f in tactile_files]),
+        Stream("actions.csv", "rows", [f"actions.csv line {i + 2}" for i in range(len(rows))]),
+    ]
+    problems = check_lengths(streams, meta, min_frames, name)
     if problems:
         return None, problems
     vision, vision_hw, p_v = read_modality(vision_files, name, size)
@@ -589,11 +625,15 @@ def read_npz_trial(
         # check_actions speaks of CSV lines; here the same rows are frames of the npz arrays.
         where = f"{rel} arrays 'actions'/'t'"
         return None, [Problem(p.trial, where, p.what, p.fix) for p in problems]
-    labels = {
-        key: [f"{rel} array '{key}' frame {i}" for i in range(len(arr))]
-        for key, arr in (("vision", vision), ("tactile", tactile), ("actions", actions))
-    }
-    problems = check_lengths(labels, merged, min_frames, name)
+    streams = [
+        Stream(f"{rel} array '{key}'", unit, [f"{rel} array '{key}' frame {i}" for i in range(n)])
+        for key, unit, n in (
+            ("vision", "frames", len(vision)),
+            ("tactile", "frames", len(tactile)),
+            ("actions", "rows", len(actions)),
+        )
+    ]
+    problems = check_lengths(streams, merged, min_frames, name)
     if problems:
         return None, problems
     if "tactile_ref" in arrays:
