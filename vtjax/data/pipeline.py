@@ -141,10 +141,17 @@ class WindowIterator:
       with occlusion: vision_input [B, T, H, W, 3] (box zeroed), occlusion_mask [B, T, H, W, 1].
     With drop_remainder every batch has batch_size windows; without it the last may be smaller.
 
-    ``get_state()`` returns {"epoch", "position"} of the next batch to be consumed; after
-    ``set_state`` the iterator yields exactly what an uninterrupted one would. A background thread
-    prepares up to ``prefetch`` batches ahead in the same order (prefetch=0: none). One stream
-    runs at a time: starting a new one (or set_state, close) ends the previous one.
+    ``batch_size`` is the global batch. In a run of ``process_count`` processes, the process
+    ``process_index`` yields only its rows ``[i * b, (i + 1) * b)``, b = batch_size /
+    process_count, of every global batch: all processes walk the same window order, so together
+    they see exactly the batches of a one-process run (a smaller last batch may leave a process
+    fewer rows, or none).
+
+    ``get_state()`` returns {"epoch", "position"} of the next global batch to be consumed; after
+    ``set_state`` the iterator yields exactly what an uninterrupted one would, on any number of
+    processes. A background thread prepares up to ``prefetch`` batches ahead in the same order
+    (prefetch=0: none). One stream runs at a time: starting a new one (or set_state, close) ends
+    the previous one.
     """
 
     def __init__(
@@ -160,9 +167,20 @@ class WindowIterator:
         drop_remainder: bool = True,
         occlusion=None,
         prefetch: int = 2,
+        process_index: int = 0,
+        process_count: int = 1,
     ):
         if seq_len < 1 or stride < 1 or batch_size < 1:
             raise ValueError("seq_len, stride and batch_size must be positive")
+        if not 0 <= process_index < process_count:
+            raise ValueError(f"process_index={process_index} must be in 0..{process_count - 1}")
+        if batch_size % process_count:
+            raise ValueError(
+                f"batch_size={batch_size} does not divide over {process_count} processes: "
+                f"use a multiple of {process_count}"
+            )
+        self.process_index, self.process_count = process_index, process_count
+        self.local_batch_size = batch_size // process_count
         self.trial_names = list(names)
         self.trials = [ds.trials[n] for n in self.trial_names]
         short = [t.name for t in self.trials if t.n_frames < seq_len]
@@ -229,10 +247,12 @@ class WindowIterator:
         return order
 
     def batch_at(self, epoch: int, step: int) -> dict:
-        """The batch at (epoch, step), computed directly (no iterator state involved)."""
+        """This process's rows of the global batch at (epoch, step), computed directly (no
+        iterator state involved)."""
         order = self.epoch_order(epoch)
-        picked = self.windows[order[step * self.batch_size : (step + 1) * self.batch_size]]
-        return self._assemble(picked)
+        rows = order[step * self.batch_size : (step + 1) * self.batch_size]
+        first = self.process_index * self.local_batch_size
+        return self._assemble(self.windows[rows[first : first + self.local_batch_size]])
 
     def _assemble(self, picked: np.ndarray) -> dict:
         T = self.seq_len

@@ -1,0 +1,237 @@
+"""Data-parallel and multi-host runs: joining the processes of a run, the device mesh, and
+global arrays built from what each process holds.
+
+A run has P processes (1 unless started as a multi-host run), each with its local devices. The
+mesh is one axis, `data`, over the first `train.devices` local devices of every process (all of
+them by default). Parameters and optimiser state are replicated on every device; the global
+batch `train.batch_size` is split over the `data` axis, and each process reads only its rows
+(`process_rows`) of every global batch. `jax.jit` with these shardings then computes the same
+step as one device: XLA inserts the gradient reduction itself.
+
+    distributed.initialize(coordinator, num_processes, process_id)   # before any other JAX use
+    mesh = distributed.make_mesh(config.train.devices)
+    distributed.check_batch(config.train.batch_size, mesh)
+    state = distributed.replicate(state, mesh)
+    batch = distributed.place_batch(local_rows, mesh)
+
+A multi-host run is requested by arguments (the `--coordinator`, `--num-processes`,
+`--process-id` flags), else by the environment variables `VTJAX_COORDINATOR` (host:port of
+process 0), `VTJAX_NUM_PROCESSES` and `VTJAX_PROCESS_ID`, else by a SLURM job step of several
+tasks (JAX's own detection reads `SLURM_*`; it makes one device visible per task, so launch one
+task per GPU). Otherwise the run is one process and nothing is initialised.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import AxisType, Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from vtjax.config import ConfigError
+
+AXIS = "data"
+ENV_COORDINATOR = "VTJAX_COORDINATOR"
+ENV_NUM_PROCESSES = "VTJAX_NUM_PROCESSES"
+ENV_PROCESS_ID = "VTJAX_PROCESS_ID"
+_SLURM_TASKS = "SLURM_NTASKS"
+_SLURM_STEP = ("SLURM_JOB_ID", "SLURM_STEP_NODELIST", "SLURM_PROCID", "SLURM_LOCALID")
+
+
+def _int_setting(value: Any, name: str) -> int | None:
+    if value is None or value == "":
+        return None
+    try:
+        return int(value)
+    except ValueError:
+        raise ConfigError(f"{name}={value!r} must be an integer") from None
+
+
+def settings(
+    coordinator: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+    environ: Mapping[str, str] = os.environ,
+) -> dict | None:
+    """`{"coordinator", "num_processes", "process_id"}` of an explicitly requested multi-host
+    run (arguments win over the `VTJAX_*` variables), or None when none is requested or it has
+    one process. A partial request is an error naming what is missing."""
+    values = {
+        "coordinator": coordinator or environ.get(ENV_COORDINATOR) or None,
+        "num_processes": _int_setting(
+            num_processes if num_processes is not None else environ.get(ENV_NUM_PROCESSES),
+            f"--num-processes / {ENV_NUM_PROCESSES}",
+        ),
+        "process_id": _int_setting(
+            process_id if process_id is not None else environ.get(ENV_PROCESS_ID),
+            f"--process-id / {ENV_PROCESS_ID}",
+        ),
+    }
+    given = [key for key, value in values.items() if value is not None]
+    if not given:
+        return None
+    flags = {
+        "coordinator": f"--coordinator HOST:PORT / {ENV_COORDINATOR}",
+        "num_processes": f"--num-processes P / {ENV_NUM_PROCESSES}",
+        "process_id": f"--process-id I / {ENV_PROCESS_ID}",
+    }
+    missing = [flags[key] for key, value in values.items() if value is None]
+    if missing:
+        raise ConfigError(
+            f"a multi-host run needs all of coordinator, num_processes and process_id; "
+            f"missing: {', '.join(missing)}"
+        )
+    count, index = values["num_processes"], values["process_id"]
+    if count < 1 or not 0 <= index < count:
+        raise ConfigError(
+            f"--process-id {index} must be in 0..{count - 1} for --num-processes {count}"
+        )
+    if ":" not in values["coordinator"]:
+        raise ConfigError(f"--coordinator {values['coordinator']!r} must be HOST:PORT")
+    return values if count > 1 else None
+
+
+def _slurm_job_step(environ: Mapping[str, str]) -> bool:
+    """A SLURM job step of several tasks, which JAX's cluster detection can join."""
+    present = all(name in environ for name in (_SLURM_TASKS, *_SLURM_STEP))
+    return present and int(environ[_SLURM_TASKS]) > 1
+
+
+def initialize(
+    coordinator: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+    environ: Mapping[str, str] = os.environ,
+) -> bool:
+    """Joins the processes of a multi-host run (`jax.distributed.initialize`); True if it did.
+
+    Call it first, before anything touches a JAX device. Explicit settings (arguments or
+    `VTJAX_*`) make every local device visible; a SLURM step uses JAX's detection. A run that
+    asked for nothing stays one process and this returns False.
+    """
+    if jax.distributed.is_initialized():
+        return True
+    explicit = settings(coordinator, num_processes, process_id, environ)
+    if explicit is not None:
+        jax.distributed.initialize(
+            coordinator_address=explicit["coordinator"],
+            num_processes=explicit["num_processes"],
+            process_id=explicit["process_id"],
+            # Explicit means explicit: no launcher detection that would narrow the devices.
+            cluster_detection_method="deactivate",
+        )
+        return True
+    if _slurm_job_step(environ):
+        jax.distributed.initialize()
+        return True
+    return False
+
+
+def shutdown() -> None:
+    """Leaves the multi-host run, if this process joined one (call it at the CLI's end)."""
+    if jax.distributed.is_initialized():
+        jax.distributed.shutdown()
+
+
+def is_main_process() -> bool:
+    """True on process 0, the one that writes logs, metrics and plots."""
+    return jax.process_index() == 0
+
+
+def make_mesh(devices: int = 0) -> Mesh:
+    """A 1-D mesh, axis `data`, over the first `devices` local devices of every process
+    (0: all), ordered by process so that process i holds the i-th block of rows.
+
+    The axis is `Auto`: XLA propagates the shardings through the model, which needs no
+    annotations of its own.
+    """
+    local = len(jax.local_devices())
+    count = local if devices == 0 else devices
+    if not 0 < count <= local:
+        raise ConfigError(
+            f"train.devices={devices} but each process has {local} "
+            f"{jax.default_backend()} device(s): use 1..{local}, or 0 for all"
+        )
+    by_process: dict[int, list] = {}
+    for device in sorted(jax.devices(), key=lambda d: (d.process_index, d.id)):
+        by_process.setdefault(device.process_index, []).append(device)
+    chosen = [device for index in sorted(by_process) for device in by_process[index][:count]]
+    return Mesh(np.array(chosen), (AXIS,), axis_types=(AxisType.Auto,))
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    """Every device holds the whole array (parameters, optimiser state, step outputs)."""
+    return NamedSharding(mesh, P())
+
+
+def rows(mesh: Mesh) -> NamedSharding:
+    """The leading (batch) axis split over `data`."""
+    return NamedSharding(mesh, P(AXIS))
+
+
+def _processes(mesh: Mesh) -> int:
+    return len({device.process_index for device in mesh.devices.flat})
+
+
+def check_batch(batch_size: int, mesh: Mesh, field: str = "train.batch_size") -> None:
+    """Raises ConfigError unless the global batch splits evenly over the mesh's devices."""
+    devices, processes = mesh.size, _processes(mesh)
+    if batch_size % devices == 0:
+        return
+    per_process = f" ({processes} processes x {devices // processes})" if processes > 1 else ""
+    raise ConfigError(
+        f"{field}={batch_size} does not divide over the {devices} devices of the run"
+        f"{per_process}: set {field} to a multiple of {devices} "
+        f"(e.g. {max(devices, batch_size // devices * devices)}), or use fewer devices with "
+        f"--set train.devices=N"
+    )
+
+
+def process_rows(batch_size: int) -> slice:
+    """The rows of a global batch of `batch_size` that this process reads."""
+    count = jax.process_count()
+    local = batch_size // count
+    return slice(jax.process_index() * local, (jax.process_index() + 1) * local)
+
+
+def place_batch(local: dict, mesh: Mesh) -> dict:
+    """Global `[B, ...]` arrays split over `data` from this process's rows `{name: [B/P, ...]}`
+    (numpy), P being the number of processes."""
+    sharding = rows(mesh)
+    return jax.tree.map(
+        lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), local
+    )
+
+
+def replicate(tree: Any, mesh: Mesh) -> Any:
+    """`tree` (the same values on every process) as arrays replicated over the mesh.
+
+    Every leaf goes through a host copy: `device_put` could alias the existing device buffer,
+    which the donating train step would then delete under the caller's feet.
+    """
+    sharding = replicated(mesh)
+    return jax.tree.map(
+        lambda x: jax.make_array_from_process_local_data(sharding, np.array(x)), tree
+    )
+
+
+def replicated_shapes(tree: Any, mesh: Mesh) -> Any:
+    """Shapes and dtypes of `tree` with the replicated sharding: the target that makes Orbax
+    restore a checkpoint straight onto the mesh, whatever mesh wrote it."""
+    sharding = replicated(mesh)
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), tree)
+
+
+def describe(mesh: Mesh) -> dict:
+    """Device and process counts of the run, for its metadata and metrics."""
+    return {
+        "platform": mesh.devices.flat[0].platform,
+        "devices": int(mesh.size),
+        "processes": _processes(mesh),
+        "process_index": jax.process_index(),
+        "local_devices": int(mesh.size) // _processes(mesh),
+    }
