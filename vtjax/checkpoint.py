@@ -76,7 +76,8 @@ def checksum(state: Any) -> dict:
     Replicated arrays are read from their local copy, so every process of a run can compute it."""
     digest = hashlib.sha256()
     leaves = sorted(
-        (_path_name(path), leaf) for path, leaf in jax.tree_util.tree_flatten_with_path(state)[0]
+        ((_path_name(path), leaf) for path, leaf in jax.tree_util.tree_flatten_with_path(state)[0]),
+        key=lambda named: named[0],
     )
     for name, leaf in leaves:
         value = _host_value(leaf)
@@ -105,6 +106,14 @@ def _host_value(leaf) -> np.ndarray:
     return np.asarray(leaf)
 
 
+# What TensorStore adds to an error that the message already says (the path) or that no user
+# needs (its spec).
+_TENSORSTORE_LOCATION = re.compile(
+    r' in OCDBT database at local file "[^"]*"|\s*\[tensorstore_spec.*', re.DOTALL
+)
+_TENSORSTORE_OS_ERROR = re.compile(r":\s*(?P<what>[^:\[\]]+?)\s*\[os_error_code='(?P<errno>\d+)'\]")
+
+
 def _reason(error: BaseException, limit: int = 200) -> str:
     """One line for a message: the innermost cause's type and the start of its text's first
     line, or, for TensorStore's page-long errors, the operating system's words for what failed."""
@@ -117,14 +126,6 @@ def _reason(error: BaseException, limit: int = 200) -> str:
     line = text.splitlines()[0] if text else ""
     line = line if len(line) <= limit else line[:limit] + " ..."
     return f"{type(error).__name__}: {line}" if line else type(error).__name__
-
-
-# What TensorStore adds to an error that the message already says (the path) or that no user
-# needs (its spec).
-_TENSORSTORE_LOCATION = re.compile(
-    r' in OCDBT database at local file "[^"]*"|\s*\[tensorstore_spec.*', re.DOTALL
-)
-_TENSORSTORE_OS_ERROR = re.compile(r":\s*(?P<what>[^:\[\]]+?)\s*\[os_error_code='(?P<errno>\d+)'\]")
 
 
 def _errno(error: BaseException) -> int | None:
