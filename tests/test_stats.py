@@ -89,6 +89,22 @@ def test_paired_difference_draws_trials_once_and_seeds_independently():
     assert ours.high == pytest.approx(high, abs=0.04 * (high - low))
 
 
+def test_same_runs_draws_seeds_once_for_both():
+    a = made_up(2, 4, seed=8)
+    b = made_up(2, 4, seed=9, shift=0.01)
+    values = [
+        b[np.ix_(seeds, trials)].mean() - a[np.ix_(seeds, trials)].mean()
+        for trials in itertools.product(range(4), repeat=4)
+        for seeds in itertools.product(range(2), repeat=2)
+    ]
+    low, high = np.quantile(values, [0.025, 0.975])
+    ours = stats.improvement(a, b, same_runs=True, resamples=60000)
+    assert ours.low == pytest.approx(low, abs=0.04 * (high - low))
+    assert ours.high == pytest.approx(high, abs=0.04 * (high - low))
+    with pytest.raises(ValueError, match="as many seeds"):
+        stats.improvement(a, b[:1], same_runs=True)
+
+
 def test_relative_improvement_is_the_ratio_of_means():
     a = made_up(1, 10, seed=7)
     b = 2.0 * a  # A's error is half of B's on every trial: every resample's ratio is 0.5

@@ -108,6 +108,7 @@ def improvement(
     *,
     higher_is_better: bool = False,
     relative: bool = False,
+    same_runs: bool = False,
     level: float = LEVEL,
     resamples: int = RESAMPLES,
     seed: int = RESAMPLE_SEED,
@@ -116,8 +117,9 @@ def improvement(
 
     `a` `[Sa, N]`, `b` `[Sb, N]`. The improvement is mean(b) - mean(a) for a lower-is-better
     score (mean(a) - mean(b) when `higher_is_better`); with `relative` it is divided by mean(b)
-    (so 0.3 = A's error is 30 % below B's). Trials are drawn once per resample for both, seeds
-    independently. `seeds` in the result is min(Sa, Sb).
+    (so 0.3 = A's error is 30 % below B's). Trials are drawn once per resample for both; seeds
+    independently, or once for both with `same_runs` (A and B are two scorings of the same
+    trained runs, e.g. a model and its ablated input). `seeds` in the result is min(Sa, Sb).
     """
     a, b = _as_cells(a), _as_cells(b)
     if a.shape[1] != b.shape[1]:
@@ -127,7 +129,9 @@ def improvement(
     rng = np.random.default_rng(seed)
     trials = _draws(rng, a.shape[1], resamples)
     seeds_a = _draws(rng, a.shape[0], resamples)
-    seeds_b = _draws(rng, b.shape[0], resamples)
+    if same_runs and a.shape[0] != b.shape[0]:
+        raise ValueError(f"same_runs needs as many seeds for both: {a.shape[0]} and {b.shape[0]}")
+    seeds_b = seeds_a if same_runs else _draws(rng, b.shape[0], resamples)
 
     def gain(mean_a, mean_b):
         difference = mean_a - mean_b if higher_is_better else mean_b - mean_a

@@ -1,0 +1,723 @@
+"""The paper's experiments as data: train and evaluate every (config, seed), then report.
+
+    python -m vtjax.suite run paper --out results/cpu [--seeds 0,1,2] [--only table3,table4]
+                                    [--scale cpu|paper] [--set section.key=value ...]
+    python -m vtjax.suite report results/cpu
+
+A suite file (`configs/suites/NAME.json`, docs/experiments.md) holds:
+
+- `scales`: per scale, the folder of the experiment configs (relative to the suite file) and the
+  overrides that make the scale (`--scale cpu` is the default);
+- `seeds`: the default training seeds (`train.seed`);
+- `groups`: per table or figure, the configs it compares, its evaluation variants ("default" =
+  the run's own protocol, "occluded" = the same runs scored with the contact box occluded), the
+  metrics of its table and whether it draws a per-step figure;
+- `findings`: claims made of paired comparisons (config A better than config B on a metric, in
+  an evaluation variant), judged by `vtjax.stats`;
+- `protocol`: the checks that the scale lets the findings show (the proposed model's gain over
+  copy-last-frame and over its shuffled-action baseline).
+
+Every (config, seed) is an ordinary run directory `OUT/runs/<config>-seed<k>/` trained with
+`vtjax.training.train` (which resumes from the latest checkpoint), evaluated with
+`vtjax.evaluation.evaluate` and scored per trial with `vtjax.attribution.attribute`. A run is
+finished when `OUT/runs/<name>/suite-run.json` exists; finished runs are skipped, unfinished ones
+resumed, so the suite can be killed at any moment and rerun. `OUT/suite.json` records the suite,
+scale, seeds and overrides; a rerun with other settings is refused. The report (`OUT/report/`)
+is rebuilt from the finished runs alone and says which are missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from vtjax import attribution, evaluation, stats, training
+from vtjax import config as config_lib
+from vtjax.config import Config
+
+SUITES_DIR = pathlib.Path(__file__).resolve().parent.parent / "configs" / "suites"
+SUITE_KEYS = {"description", "seeds", "scales", "groups", "findings", "protocol"}
+GROUP_KEYS = {"title", "configs", "eval", "metrics", "figure", "target"}
+FINDING_KEYS = {"id", "claim", "comparisons", "summary"}
+COMPARISON_KEYS = {"group", "a", "b", "metric", "expect", "eval", "margin"}
+PROTOCOL_KEYS = {"group", "config", "metric", "min_gain_over_copy"}
+EVAL_VARIANTS = ("default", "occluded")
+HIGHER_IS_BETTER = {"ssim", "psnr", "ssim_inside", "ssim_outside", "psnr_inside", "psnr_outside"}
+METRIC_NAMES = {
+    "mae": "MAE",
+    "ssim": "SSIM",
+    "psnr": "PSNR",
+    "mae_moving": "moving-region MAE",
+    "mae_inside": "MAE inside the box",
+    "mae_outside": "MAE outside the box",
+    "ssim_inside": "SSIM inside the box",
+    "ssim_outside": "SSIM outside the box",
+}
+DONE = "suite-run.json"
+
+
+class SuiteError(ValueError):
+    """A suite file, option or output folder is invalid; the message says which and the fix."""
+
+
+# --------------------------------------------------------------------------------------------
+# Suite files
+
+
+def _check_keys(where: str, value: dict, allowed: set[str], required: set[str]) -> None:
+    if not isinstance(value, dict):
+        raise SuiteError(f"{where}: expected a JSON object")
+    unknown = sorted(set(value) - allowed)
+    if unknown:
+        raise SuiteError(f"{where}: unknown keys {unknown}; valid: {sorted(allowed)}")
+    missing = sorted(required - set(value))
+    if missing:
+        raise SuiteError(f"{where}: missing keys {missing}")
+
+
+def suite_path(name: str | pathlib.Path) -> pathlib.Path:
+    """A suite file: a path, or a name in configs/suites/ (with or without .json)."""
+    path = pathlib.Path(name)
+    candidates = [path, path.with_suffix(".json"), SUITES_DIR / path, SUITES_DIR / f"{path}.json"]
+    for candidate in candidates:
+        if candidate.is_file():
+            return candidate.resolve()
+    raise SuiteError(f"suite {name!r} not found; the suites in {SUITES_DIR}: {list_suites()}")
+
+
+def list_suites() -> list[str]:
+    return sorted(p.stem for p in SUITES_DIR.glob("*.json"))
+
+
+def validate(suite: dict, where: str) -> dict:
+    """Checks a suite's structure and cross-references; returns it unchanged."""
+    _check_keys(where, suite, SUITE_KEYS, {"scales", "groups", "seeds"})
+    for scale, spec in suite["scales"].items():
+        _check_keys(f"{where}: scales.{scale}", spec, {"configs", "set", "note"}, {"configs"})
+    groups = suite["groups"]
+    for name, group in groups.items():
+        _check_keys(f"{where}: groups.{name}", group, GROUP_KEYS, {"title", "configs"})
+        bad = [v for v in group.get("eval", ["default"]) if v not in EVAL_VARIANTS]
+        if bad:
+            raise SuiteError(f"{where}: groups.{name}.eval {bad}: choose from {EVAL_VARIANTS}")
+    for i, finding in enumerate(suite.get("findings", [])):
+        at = f"{where}: findings[{i}]"
+        _check_keys(at, finding, FINDING_KEYS, {"id", "claim", "comparisons"})
+        for j, comparison in enumerate(finding["comparisons"]):
+            cat = f"{at}.comparisons[{j}]"
+            _check_keys(cat, comparison, COMPARISON_KEYS, {"group", "a", "b", "metric", "expect"})
+            group = groups.get(comparison["group"])
+            if group is None:
+                raise SuiteError(f"{cat}: unknown group {comparison['group']!r}")
+            for side in ("a", "b"):
+                if comparison[side] not in group["configs"]:
+                    raise SuiteError(
+                        f"{cat}: {side}={comparison[side]!r} is not a config of group "
+                        f"{comparison['group']!r}: {group['configs']}"
+                    )
+            if comparison["expect"] not in stats.EXPECTATIONS:
+                raise SuiteError(f"{cat}: expect must be one of {stats.EXPECTATIONS}")
+            if comparison.get("eval", "default") not in group.get("eval", ["default"]):
+                raise SuiteError(f"{cat}: eval {comparison['eval']!r} is not run by its group")
+    if "protocol" in suite:
+        _check_keys(f"{where}: protocol", suite["protocol"], PROTOCOL_KEYS, PROTOCOL_KEYS)
+    return suite
+
+
+def load_suite(name: str | pathlib.Path) -> tuple[dict, pathlib.Path]:
+    path = suite_path(name)
+    try:
+        suite = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise SuiteError(f"{path}: invalid JSON at line {err.lineno}: {err.msg}") from None
+    return validate(suite, str(path)), path
+
+
+# --------------------------------------------------------------------------------------------
+# The plan: which runs, with which configs
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One (config, seed) of the suite and where it lives."""
+
+    config_name: str
+    seed: int
+    workdir: pathlib.Path
+    config: Config
+    evals: tuple[str, ...]
+
+    @property
+    def name(self) -> str:
+        return self.workdir.name
+
+
+def selected_groups(suite: dict, only: list[str] | None) -> list[str]:
+    groups = list(suite["groups"])
+    if not only:
+        return groups
+    unknown = [g for g in only if g not in groups]
+    if unknown:
+        raise SuiteError(f"--only {unknown}: the suite's groups are {groups}")
+    return [g for g in groups if g in only]
+
+
+def plan(settings: dict, out: pathlib.Path) -> list[Run]:
+    """The runs of the recorded `settings` (see `settings_for`), in suite order."""
+    suite, scale = settings["suite"], settings["scale"]
+    spec = suite["scales"][scale]
+    config_dir = pathlib.Path(settings["suite_dir"]) / spec["configs"]
+    overrides = list(spec.get("set", [])) + list(settings["set"])
+    evals: dict[str, list[str]] = {}
+    for group in selected_groups(suite, settings["only"]):
+        for name in suite["groups"][group]["configs"]:
+            for variant in suite["groups"][group].get("eval", ["default"]):
+                if variant not in evals.setdefault(name, []):
+                    evals[name].append(variant)
+    runs = []  # seed-major: a suite cut short still has every config at its first seeds
+    for seed in settings["seeds"]:
+        for name, variants in evals.items():
+            try:
+                config = config_lib.load(config_dir / name, [*overrides, f"train.seed={seed}"])
+            except config_lib.ConfigError as err:
+                raise SuiteError(f"config {name} at scale {scale}: {err}") from None
+            workdir = out / "runs" / f"{name}-seed{seed}"
+            runs.append(Run(name, seed, workdir, config, tuple(variants)))
+    return runs
+
+
+def settings_for(suite_name, *, scale, seeds, only, overrides) -> dict:
+    suite, path = load_suite(suite_name)
+    if scale not in suite["scales"]:
+        raise SuiteError(f"--scale {scale!r}: the suite's scales are {list(suite['scales'])}")
+    selected_groups(suite, only)
+    return {
+        "suite_file": str(path),
+        "suite_dir": str(path.parent),
+        "suite": suite,
+        "scale": scale,
+        "seeds": list(seeds if seeds else suite["seeds"]),
+        "only": list(only or []),
+        "set": list(overrides),
+    }
+
+
+def record_settings(out: pathlib.Path, settings: dict) -> dict:
+    """Writes OUT/suite.json, or checks that a rerun asks for the same suite, scale and
+    overrides. Seeds and groups may grow: the recorded ones become the union (no --only = all)."""
+    path = out / "suite.json"
+    if path.exists():
+        saved = json.loads(path.read_text())
+        for key in ("suite", "scale", "set"):
+            if saved[key] != settings[key]:
+                raise SuiteError(
+                    f"{out} holds a suite run with another {key} ({path}); use another --out, "
+                    "or rerun with the recorded settings"
+                )
+        seeds = saved["seeds"] + [s for s in settings["seeds"] if s not in saved["seeds"]]
+        if saved["only"] and settings["only"]:
+            only = saved["only"] + [g for g in settings["only"] if g not in saved["only"]]
+        else:
+            only = []
+        settings = {**saved, "seeds": seeds, "only": only}
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(settings, indent=1))
+    tmp.replace(path)
+    return settings
+
+
+# --------------------------------------------------------------------------------------------
+# Running
+
+
+def eval_dir(run: Run, variant: str) -> pathlib.Path:
+    occlude = True if variant == "occluded" else run.config.data.occlude
+    return evaluation.output_dir(run.workdir, run.config, run.config.eval.split, occlude)
+
+
+def finished(run: Run) -> bool:
+    return (run.workdir / DONE).is_file()
+
+
+def execute(run: Run) -> dict:
+    """Trains (or resumes), evaluates and scores one run; returns its timings."""
+    start = time.perf_counter()
+    result = training.train(run.config, run.workdir)
+    if getattr(result, "status", "") == "interrupted":
+        raise KeyboardInterrupt
+    trained = time.perf_counter()
+    if not (run.workdir / "eval" / "metrics.json").is_file():
+        evaluation.evaluate(run.workdir)
+    for variant in run.evals:
+        occlude = True if variant == "occluded" else None
+        attribution.attribute(run.workdir, occlude=occlude, out=eval_dir(run, variant))
+    done = time.perf_counter()
+    timing = {"train_s": round(trained - start, 1), "eval_s": round(done - trained, 1)}
+    (run.workdir / DONE).write_text(
+        json.dumps({"config": run.config_name, "seed": run.seed, **timing})
+    )
+    return timing
+
+
+def _clock(seconds: float) -> str:
+    minutes, seconds = divmod(int(seconds), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours}:{minutes:02d}:{seconds:02d}"
+
+
+def run_suite(suite_name, out, *, scale="cpu", seeds=None, only=None, overrides=()) -> dict:
+    """Runs every unfinished run of the suite, then writes the report; returns the report."""
+    out = pathlib.Path(out)
+    requested = settings_for(suite_name, scale=scale, seeds=seeds, only=only, overrides=overrides)
+    settings = record_settings(out, requested)
+    runs = plan({**settings, "seeds": requested["seeds"], "only": requested["only"]}, out)
+    todo = [run for run in runs if not finished(run)]
+    print(
+        f"suite: {len(runs)} runs, {len(runs) - len(todo)} finished, {len(todo)} to do", flush=True
+    )
+    started = time.perf_counter()
+    for index, run in enumerate(todo):
+        print(f"[{index + 1}/{len(todo)}] {run.name}", flush=True)
+        timing = execute(run)
+        elapsed = time.perf_counter() - started
+        eta = elapsed / (index + 1) * (len(todo) - index - 1)
+        print(
+            f"[{index + 1}/{len(todo)}] {run.name} done: train {timing['train_s']:.0f} s, "
+            f"evaluation {timing['eval_s']:.0f} s; elapsed {_clock(elapsed)}, eta {_clock(eta)}",
+            flush=True,
+        )
+    return write_report(out)
+
+
+# --------------------------------------------------------------------------------------------
+# Collecting per-trial scores
+
+
+def read_scores(run: Run, variant: str) -> dict | None:
+    path = eval_dir(run, variant) / "attribution.json"
+    if not finished(run) or not path.is_file():
+        return None
+    return json.loads(path.read_text())
+
+
+def cells(reports: list[dict], method: str, metric: str) -> tuple[np.ndarray, list[str]] | None:
+    """`[S, N]` per-trial scores of `method` over the seeds' reports, keeping the trials that
+    have a value in every seed; None when there is none."""
+    if not reports or any(metric not in r["variants"].get(method, {}) for r in reports):
+        return None
+    trials = reports[0]["trials"]
+    values = np.array(
+        [
+            [np.nan if v is None else v for v in r["variants"][method][metric]["per_trial"]]
+            for r in reports
+        ]
+    )
+    keep = ~np.isnan(values).any(axis=0)
+    if not keep.any():
+        return None
+    return values[:, keep], [t for t, k in zip(trials, keep, strict=True) if k]
+
+
+def aligned(a, b):
+    """The two `cells` results restricted to their common trials (the pairing)."""
+    (va, ta), (vb, tb) = a, b
+    common = [t for t in ta if t in tb]
+    if not common:
+        return None
+    return va[:, [ta.index(t) for t in common]], vb[:, [tb.index(t) for t in common]]
+
+
+def per_step_cells(reports: list[dict], method: str, metric: str, step: int) -> np.ndarray | None:
+    values = np.array(
+        [
+            [
+                np.nan if row[step] is None else row[step]
+                for row in r["variants"][method][metric]["per_trial_step"]
+            ]
+            for r in reports
+        ]
+    )
+    values = values[:, ~np.isnan(values).any(axis=0)]
+    return values if values.size else None
+
+
+# --------------------------------------------------------------------------------------------
+# The report
+
+
+def collect(out: pathlib.Path) -> tuple[dict, list[Run], dict]:
+    path = out / "suite.json"
+    if not path.is_file():
+        raise SuiteError(f"{out} holds no suite run (no suite.json): run python -m vtjax.suite run")
+    settings = json.loads(path.read_text())
+    runs = plan(settings, out)
+    scores: dict = {}
+    for run in runs:
+        for variant in run.evals:
+            report = read_scores(run, variant)
+            if report is not None:
+                scores.setdefault((run.config_name, variant), []).append(report)
+    return settings, runs, scores
+
+
+def interval_cell(value: dict | None, digits: int = 4) -> str:
+    if value is None:
+        return "—"
+    return f"{value['mean']:.{digits}f} [{value['low']:.{digits}f}, {value['high']:.{digits}f}]"
+
+
+def group_table(suite: dict, group: str, scores: dict) -> dict:
+    spec = suite["groups"][group]
+    metrics_ = spec.get("metrics", ["mae", "ssim", "mae_moving"])
+    out = {"title": spec["title"], "metrics": metrics_, "evals": {}}
+    for variant in spec.get("eval", ["default"]):
+        rows = []
+        baselines = {}
+        for name in spec["configs"]:
+            reports = scores.get((name, variant), [])
+            row = {"config": name, "seeds": len(reports), "values": {}, "attribution": {}}
+            for metric in metrics_:
+                got = cells(reports, "model", metric)
+                row["values"][metric] = stats.interval(got[0]).as_dict() if got else None
+                copy = cells(reports, "copy_last_frame", metric)
+                if copy and metric not in baselines:
+                    baselines[metric] = stats.interval(copy[0]).as_dict()
+            if reports:
+                row["trials"] = len(reports[0]["trials"])
+                for method in attribution.VARIANTS[1:]:
+                    pair = [cells(reports, m, "mae_moving") for m in ("model", method)]
+                    if all(pair):
+                        model_cells, method_cells = aligned(*pair)
+                        gap = stats.improvement(model_cells, method_cells, same_runs=True)
+                        row["attribution"][method] = gap.as_dict()
+            rows.append(row)
+        out["evals"][variant] = {"rows": rows, "copy_last_frame": baselines}
+    return out
+
+
+def comparison_result(comparison: dict, scores: dict) -> dict:
+    variant = comparison.get("eval", "default")
+    metric = comparison["metric"]
+    a = cells(scores.get((comparison["a"], variant), []), "model", metric)
+    b = cells(scores.get((comparison["b"], variant), []), "model", metric)
+    result = {**comparison, "eval": variant}
+    if not a or not b or aligned(a, b) is None:
+        return {**result, "verdict": "missing", "improvement": None}
+    va, vb = aligned(a, b)
+    higher = metric in HIGHER_IS_BETTER
+    gain = stats.improvement(va, vb, higher_is_better=higher)
+    margin = comparison.get("margin", stats.MARGIN) * abs(float(vb.mean()))
+    verdict = stats.verdict(comparison["expect"], gain.low, gain.high, margin)
+    return {
+        **result,
+        "improvement": gain.as_dict(),
+        "relative": gain.mean / float(vb.mean()),
+        "margin": margin,
+        "verdict": verdict,
+    }
+
+
+def protocol_checks(suite: dict, scores: dict) -> dict | None:
+    spec = suite.get("protocol")
+    if not spec:
+        return None
+    reports = scores.get((spec["config"], "default"), [])
+    model_cells = cells(reports, "model", spec["metric"])
+    out = {**spec, "seeds": len(reports)}
+    if not model_cells:
+        return {**out, "status": "missing"}
+    for baseline in ("copy_last_frame", "shuffled_action"):
+        other = cells(reports, baseline, spec["metric"])
+        if other:
+            va, vb = aligned(model_cells, other)
+            out[baseline] = {
+                "relative": stats.improvement(va, vb, relative=True, same_runs=True).as_dict(),
+                "absolute": stats.improvement(va, vb, same_runs=True).as_dict(),
+            }
+    copy = out.get("copy_last_frame", {}).get("relative")
+    shuffled = out.get("shuffled_action", {}).get("absolute")
+    out["status"] = (
+        "met"
+        if copy and shuffled and copy["mean"] >= spec["min_gain_over_copy"] and shuffled["low"] > 0
+        else "not met"
+    )
+    return out
+
+
+def write_report(out: pathlib.Path) -> dict:
+    """Rebuilds OUT/report/ (tables.md, tables.json, findings.md, figures) from finished runs."""
+    out = pathlib.Path(out)
+    settings, runs, scores = collect(out)
+    suite = settings["suite"]
+    groups = selected_groups(suite, settings["only"])
+    missing = [run.name for run in runs if not finished(run)]
+    tables = {group: group_table(suite, group, scores) for group in groups}
+    findings = []
+    for finding in suite.get("findings", []):
+        if not all(c["group"] in groups for c in finding["comparisons"]):
+            continue
+        results = [comparison_result(c, scores) for c in finding["comparisons"]]
+        verdicts = [r["verdict"] for r in results]
+        verdict = "missing" if "missing" in verdicts else stats.combine(verdicts)
+        findings.append({**finding, "comparisons": results, "verdict": verdict})
+    report = {
+        "scale": settings["scale"],
+        "seeds": settings["seeds"],
+        "set": settings["set"],
+        "runs": len(runs),
+        "missing": missing,
+        "method": stats.METHOD.format(resamples=stats.RESAMPLES, seed=stats.RESAMPLE_SEED),
+        "tables": tables,
+        "findings": findings,
+        "protocol": protocol_checks(suite, scores)
+        if "protocol" in suite and (suite["protocol"]["group"] in groups)
+        else None,
+    }
+    folder = out / "report"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "tables.json").write_text(json.dumps(report, indent=1))
+    (folder / "tables.md").write_text(tables_markdown(report))
+    (folder / "findings.md").write_text(findings_markdown(report))
+    for group in groups:
+        if suite["groups"][group].get("figure"):
+            plot_group(folder / f"{suite['groups'][group]['figure']}.png", suite, group, scores)
+    timings = {
+        run.name: json.loads((run.workdir / DONE).read_text()) for run in runs if finished(run)
+    }
+    (folder / "timing.json").write_text(json.dumps(timings, indent=1))
+    print(f"wrote {folder}/ ({len(runs) - len(missing)} of {len(runs)} runs finished)")
+    return report
+
+
+def tables_markdown(report: dict) -> str:
+    lines = [
+        f"# Tables (scale {report['scale']}, seeds {report['seeds']})",
+        "",
+        "Each cell: mean over seeds and test trials [95 % interval]. Method: "
+        + report["method"]
+        + ".",
+        "",
+    ]
+    if report["missing"]:
+        lines += [f"Missing runs ({len(report['missing'])}): {', '.join(report['missing'])}", ""]
+    for table in report["tables"].values():
+        for variant, body in table["evals"].items():
+            title = table["title"] + ("" if variant == "default" else f" ({variant})")
+            names = [METRIC_NAMES.get(m, m) for m in table["metrics"]]
+            lines += [f"## {title}", "", "| config | seeds | " + " | ".join(names) + " |"]
+            lines.append("| --- | --- |" + " --- |" * len(names))
+            for row in body["rows"]:
+                values = [interval_cell(row["values"].get(m)) for m in table["metrics"]]
+                lines.append(f"| {row['config']} | {row['seeds']} | " + " | ".join(values) + " |")
+            copy = [interval_cell(body["copy_last_frame"].get(m)) for m in table["metrics"]]
+            lines += ["| copy last frame | | " + " | ".join(copy) + " |", ""]
+            attributed = [r for r in body["rows"] if r["attribution"]]
+            if attributed:
+                methods = [m for m in attribution.VARIANTS[1:] if m != "copy_last_frame"]
+                lines += [
+                    "Attribution: moving-region MAE of the ablated input minus the intact model "
+                    "(positive: the model uses that input).",
+                    "",
+                    "| config | " + " | ".join(methods) + " |",
+                    "| --- |" + " --- |" * len(methods),
+                ]
+                for row in attributed:
+                    got = [interval_cell(row["attribution"].get(m), 5) for m in methods]
+                    lines.append(f"| {row['config']} | " + " | ".join(got) + " |")
+                lines.append("")
+    return "\n".join(lines)
+
+
+def findings_markdown(report: dict) -> str:
+    lines = [f"# Findings (scale {report['scale']}, seeds {report['seeds']})", ""]
+    lines += [
+        "Each comparison is the improvement of A over B on the same test trials (positive: A "
+        "better), mean [95 % interval]. Method: " + report["method"] + ". Verdicts: `better` is "
+        "reproduced when the interval lies above 0 and contradicted when below; "
+        "`at_least_as_good` is reproduced when the interval lies above -margin and contradicted "
+        "when below it; `no_better` is reproduced when it lies below +margin and contradicted "
+        "when above it; margin = 5 % of B's mean. A finding is reproduced when all its "
+        "comparisons are, contradicted when any is.",
+        "",
+    ]
+    protocol = report.get("protocol")
+    if protocol:
+        lines += [f"## Protocol check: {protocol['config']} on {protocol['metric']}", ""]
+        if protocol["status"] == "missing":
+            lines += ["Missing: no finished run of the proposed model.", ""]
+        else:
+            for baseline in ("copy_last_frame", "shuffled_action"):
+                got = protocol.get(baseline)
+                if got:
+                    lines.append(
+                        f"- over {baseline}: relative gain {interval_cell(got['relative'], 3)}, "
+                        f"absolute {interval_cell(got['absolute'], 5)}"
+                    )
+            lines += [
+                f"- requirement: gain over copy-last-frame >= {protocol['min_gain_over_copy']:.0%}"
+                f" and gain over shuffled-action above 0: **{protocol['status']}**",
+                "",
+            ]
+    for finding in report["findings"]:
+        lines += [f"## ({finding['id']}) {finding['claim']}: **{finding['verdict']}**", ""]
+        for c in finding["comparisons"]:
+            where = "" if c["eval"] == "default" else f", {c['eval']}"
+            head = (
+                f"- {c['a']} {c['expect'].replace('_', ' ')} than {c['b']} on {c['metric']}{where}"
+            )
+            if c["improvement"] is None:
+                lines.append(f"{head}: missing runs")
+                continue
+            lines.append(
+                f"{head}: {interval_cell(c['improvement'], 5)} ({c['relative']:+.1%} of B), "
+                f"margin {c['margin']:.5f}, seeds {c['improvement']['seeds']}, trials "
+                f"{c['improvement']['trials']}: {c['verdict']}"
+            )
+        lines += ["", sentence(finding), ""]
+    if report["missing"]:
+        lines += [f"Missing runs: {', '.join(report['missing'])}", ""]
+    return "\n".join(lines)
+
+
+def sentence(finding: dict) -> str:
+    """One sentence of reasoning for a finding's verdict."""
+    verdict = finding["verdict"]
+    parts = [c for c in finding["comparisons"] if c["improvement"] is not None]
+    if verdict == "missing" or not parts:
+        return "Not judged: some of its runs are not finished."
+    if verdict == "reproduced":
+        return "Every comparison's interval lies on the side the paper's claim predicts."
+    if verdict == "contradicted":
+        bad = [c for c in parts if c["verdict"] == "contradicted"]
+        return (
+            "The interval of "
+            + ", ".join(f"{c['a']} vs {c['b']}" for c in bad)
+            + " lies on the opposite side of the claim."
+        )
+    unsure = [c for c in parts if c["verdict"] == "inconclusive"]
+    return (
+        "The interval of "
+        + ", ".join(f"{c['a']} vs {c['b']}" for c in unsure)
+        + " straddles the decision bound: these seeds and trials cannot tell."
+    )
+
+
+def plot_group(path: pathlib.Path, suite: dict, group: str, scores: dict) -> None:
+    """Per-step mean and 95 % band of each config (and copy-last-frame) for MAE and the
+    moving-region MAE (and MAE inside the box when the table has it)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    spec = suite["groups"][group]
+    variant = spec.get("eval", ["default"])[-1]
+    panels = [
+        m
+        for m in ("mae", "mae_moving", "mae_inside", "ssim")
+        if m in spec.get("metrics", ["mae", "ssim", "mae_moving"])
+    ]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
+    for ax, metric in zip(axes[0], panels, strict=True):
+        curves = [(name, "model") for name in spec["configs"]] + [
+            (spec["configs"][0], "copy_last_frame")
+        ]
+        for name, method in curves:
+            reports = scores.get((name, variant), [])
+            if not reports or metric not in reports[0]["variants"].get(method, {}):
+                continue
+            steps = reports[0]["steps"]
+            means, lows, highs, xs = [], [], [], []
+            for step in range(steps):
+                values = per_step_cells(reports, method, metric, step)
+                if values is None:
+                    continue
+                got = stats.interval(values, resamples=1000)
+                xs.append(step + 1)
+                means.append(got.mean)
+                lows.append(got.low)
+                highs.append(got.high)
+            label = "copy last frame" if method == "copy_last_frame" else name
+            style = "--" if method == "copy_last_frame" else "-"
+            (line,) = ax.plot(xs, means, style, label=label)
+            ax.fill_between(xs, lows, highs, color=line.get_color(), alpha=0.2)
+        ax.set_xlabel("predicted step")
+        ax.set_ylabel(METRIC_NAMES.get(metric, metric))
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(spec["title"] + ("" if variant == "default" else f" ({variant})"), fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="python -m vtjax.suite", description=__doc__.split("\n")[0]
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="train, evaluate and report every run of a suite")
+    run.add_argument("suite", help=f"a suite file or a name in configs/suites/ ({list_suites()})")
+    run.add_argument("--out", required=True, help="output folder (run dirs and the report)")
+    run.add_argument(
+        "--seeds", default="", help="comma-separated training seeds (default: the suite's)"
+    )
+    run.add_argument("--only", default="", help="comma-separated groups, e.g. table3,table4")
+    run.add_argument("--scale", default="cpu", help="cpu (default) or paper")
+    run.add_argument(
+        "--set",
+        action="extend",
+        nargs="+",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a field of every config, e.g. --set train.steps=100",
+    )
+    report = sub.add_parser("report", help="rebuild OUT/report/ from the finished runs")
+    report.add_argument("out", help="the folder of a suite run")
+    return parser.parse_args(argv)
+
+
+def _list(text: str) -> list[str]:
+    return [item.strip() for item in text.split(",") if item.strip()]
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        if args.command == "report":
+            write_report(pathlib.Path(args.out))
+            return 0
+        try:
+            seeds = [int(s) for s in _list(args.seeds)]
+        except ValueError:
+            raise SuiteError(f"--seeds {args.seeds!r}: give integers, e.g. --seeds 0,1,2") from None
+        run_suite(
+            args.suite,
+            args.out,
+            scale=args.scale,
+            seeds=seeds,
+            only=_list(args.only),
+            overrides=args.set,
+        )
+    except (SuiteError, config_lib.ConfigError, training.RunDirError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: rerun the same command to continue", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
