@@ -27,20 +27,50 @@ def test_conv_matches_tf_same_reference(size, kernel, stride):
     np.testing.assert_allclose(got, want, atol=2e-5)
 
 
-@pytest.mark.parametrize(
-    "size,kernel,stride", [(16, 5, 2), (16, 3, 2), (17, 4, 2), (8, 5, 1), (9, 3, 1)]
-)
-def test_conv2d_custom_vjp_equals_autodiff(size, kernel, stride):
+def _plain_conv(x, w, stride, padding):
+    return lax.conv_general_dilated(
+        x, w, (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+
+
+# (size, kernel, stride, padding): every form the model uses (SAME at stride 2 is asymmetric,
+# the transposed convolution's phases use 1x1/1x2/2x1/2x2 kernels with one-sided padding), and
+# paddings whose last rows no output reads (VALID at stride 2 on an even size) or that crop.
+CONV_CASES = [
+    (16, 5, 2, "same"),
+    (16, 3, 2, "same"),
+    (17, 3, 2, "same"),
+    (17, 4, 2, "same"),
+    (8, 5, 1, "same"),
+    (9, 3, 1, "same"),
+    (8, 1, 1, "same"),
+    (6, 2, 1, ((1, 0), (1, 0))),
+    (6, 2, 1, ((1, 0), (0, 0))),
+    (6, 1, 1, ((0, 0), (0, 0))),
+    (16, 3, 2, ((0, 0), (0, 0))),
+    (9, 5, 2, ((2, 1), (0, 3))),
+    (9, 3, 1, ((0, 2), (1, 0))),
+]
+
+
+def _padding(size, kernel, stride, padding):
+    if padding == "same":
+        return (layers.same_padding(size, kernel, stride),) * 2
+    return padding
+
+
+@pytest.mark.parametrize("size,kernel,stride,padding", CONV_CASES)
+def test_conv2d_custom_vjp_equals_autodiff(size, kernel, stride, padding):
     x = rand(2, size, size, 3)
     w = rand(kernel, kernel, 3, 5)
-    padding = (layers.same_padding(size, kernel, stride), layers.same_padding(size, kernel, stride))
-    probe = rand(*layers.conv2d(x, w, stride, padding).shape)
+    padding = _padding(size, kernel, stride, padding)
+    probe = rand(*_plain_conv(x, w, stride, padding).shape)
+    np.testing.assert_allclose(
+        layers.conv2d(x, w, stride, padding), _plain_conv(x, w, stride, padding), atol=1e-5
+    )
 
     def plain(x, w):
-        out = lax.conv_general_dilated(
-            x, w, (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC")
-        )
-        return jnp.sum(out * probe)
+        return jnp.sum(_plain_conv(x, w, stride, padding) * probe)
 
     def custom(x, w):
         return jnp.sum(layers.conv2d(x, w, stride, padding) * probe)
@@ -49,6 +79,40 @@ def test_conv2d_custom_vjp_equals_autodiff(size, kernel, stride):
     got = jax.grad(custom, argnums=(0, 1))(x, w)
     for g, e in zip(got, want, strict=True):
         np.testing.assert_allclose(g, e, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("size,kernel,stride,padding", CONV_CASES)
+def test_conv2d_custom_vjp_equals_autodiff_inside_scan(size, kernel, stride, padding):
+    """A recurrence through the convolution (as in a ConvLSTM), differentiated through
+    `lax.scan` under jit, against the same scan of the plain convolution."""
+    padding = _padding(size, kernel, stride, padding)
+    x0 = rand(2, size, size, 3)
+    w = rand(kernel, kernel, 3, 3)
+    out_shape = _plain_conv(x0, w, stride, padding).shape
+    xs = rand(3, *out_shape)  # per-step inputs added to the output
+    probe = rand(*out_shape)
+
+    def loss(conv_fn):
+        def run(x0, w, xs):
+            def body(h, x_t):
+                out = jnp.tanh(conv_fn(h, w, stride, padding) + x_t)
+                # Feed back at the input's size (crop/pad the output to it).
+                nxt = (
+                    jnp.zeros_like(h)
+                    .at[:, : out.shape[1], : out.shape[2], :]
+                    .set(out[:, : h.shape[1], : h.shape[2], :])
+                )
+                return nxt, out
+
+            _, outs = lax.scan(body, x0, xs)
+            return jnp.sum(outs * probe)
+
+        return jax.jit(jax.grad(run, argnums=(0, 1, 2)))
+
+    got = loss(layers.conv2d)(x0, w, xs)
+    want = loss(_plain_conv)(x0, w, xs)
+    for g, e in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, e, atol=1e-4, rtol=1e-4)
 
 
 @pytest.mark.parametrize("size", [4, 5, 8])

@@ -198,3 +198,49 @@ def test_scheduled_sampling_exact_count_and_no_retrace(default_setup):
     ]
     assert fn._cache_size() == 1
     assert len({float(v) for v in values}) > 1
+
+
+# Mixed precision: measured at this size, the bf16 rollout differs from float32 by at most
+# ~2e-3 (mean ~3e-4) on [0, 1] pixels and the gradient by ~3.5e-2 relative (global norm);
+# the tolerances below leave a factor of about 3.
+BF16_ROLLOUT_ATOL = 1e-2
+BF16_GRAD_RTOL = 0.1
+
+
+def test_bfloat16_rollout_and_gradients_are_close_to_float32(default_setup):
+    config, params, batch = default_setup
+    mixed = C.replace(config, model={"compute_dtype": "bfloat16"})
+    want = model.jit_rollout(params, config, batch, context_frames=2)
+    got = model.jit_rollout(params, mixed, batch, context_frames=2)
+    assert got.dtype == jnp.float32
+    difference = float(jnp.max(jnp.abs(got - want)))
+    assert 0 < difference < BF16_ROLLOUT_ATOL  # bf16 is really used, and close
+    hlo = model.jit_rollout.lower(params, mixed, batch, context_frames=2).as_text()
+    assert "convolution" in hlo and "bf16" in hlo
+
+    value, grads = model.loss_and_grad(params, config, batch, context_frames=2)
+    mixed_value, mixed_grads = model.loss_and_grad(params, mixed, batch, context_frames=2)
+    np.testing.assert_allclose(mixed_value, value, rtol=1e-2)
+    assert {leaf.dtype for leaf in jax.tree.leaves(mixed_grads)} == {jnp.dtype(jnp.float32)}
+    flat, flat_mixed = jax.tree.leaves(grads), jax.tree.leaves(mixed_grads)
+    error = sum(float(jnp.sum(jnp.square(a - b))) for a, b in zip(flat, flat_mixed, strict=True))
+    norm = sum(float(jnp.sum(jnp.square(a))) for a in flat)
+    assert (error / norm) ** 0.5 < BF16_GRAD_RTOL
+
+
+def test_bfloat16_training_lowers_the_loss(default_setup):
+    import optax
+
+    config, params, batch = default_setup
+    mixed = C.replace(config, model={"compute_dtype": "bfloat16"})
+    tx = optax.adam(1e-3)
+    opt_state = tx.init(params)
+    losses = []
+    for _ in range(6):
+        value, grads = model.loss_and_grad(params, mixed, batch, context_frames=2)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        losses.append(float(value))
+    assert {leaf.dtype for leaf in jax.tree.leaves(params)} == {jnp.dtype(jnp.float32)}
+    assert all(b < a for a, b in itertools.pairwise(losses)), losses  # every step lowers it
+    assert losses[-1] < 0.97 * losses[0], losses

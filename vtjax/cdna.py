@@ -56,12 +56,13 @@ def apply_kernels(frames: jax.Array, kernels: jax.Array) -> jax.Array:
     return jax.vmap(_depthwise_one)(frames, kernels)
 
 
-def apply_kernels_shifted(frames: jax.Array, kernels: jax.Array) -> jax.Array:
-    """Same as `apply_kernels`, written as an einsum over the k*k shifted copies of each frame."""
+def apply_kernels_shifted(frames: jax.Array, kernels: jax.Array, dtype=jnp.float32) -> jax.Array:
+    """Same as `apply_kernels`, written as an einsum over the k*k shifted copies of each frame,
+    computed in `dtype`, float32 out."""
     k = kernels.shape[1]
-    windows = layers.shifted_windows(frames, k)  # [B, H, W, k*k, C]
+    windows = layers.shifted_windows(frames.astype(dtype), k)  # [B, H, W, k*k, C]
     taps = kernels.reshape(kernels.shape[0], k * k, kernels.shape[-1])  # [B, k*k, N]
-    return jnp.einsum("bhwkc,bkn->bnhwc", windows, taps)
+    return layers.einsum("bhwkc,bkn->bnhwc", windows, taps, dtype)
 
 
 def composite(previous: jax.Array, transformed: jax.Array, masks: jax.Array) -> jax.Array:

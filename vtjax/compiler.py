@@ -15,7 +15,12 @@ import jax
 
 # Option name -> value, as XLA's `compiler_options` takes them (full enum names, not the short
 # forms `XLA_FLAGS` accepts).
-OPTIONS: dict[str, str] = {}
+OPTIONS: dict[str, str] = {
+    # jaxlib 0.10 routes CPU convolutions through YNNPACK fusions by default; this keeps YNNPACK
+    # for dots only and runs convolutions on XLA's Eigen kernels, which are faster forward and
+    # backward for this model's shapes (the README's speed section has the measurements).
+    "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT",
+}
 
 
 def options_for(backend: str | None = None) -> dict[str, str]:

@@ -3,6 +3,11 @@
 Every block has an `init_*(key, ...) -> params` and an apply function `f(params, x, ...)`.
 Weights are Glorot-uniform and biases zero (the TF-Slim defaults of the original CDNA code).
 
+Mixed precision: the blocks with convolutions or matmuls take a `dtype` (the config's
+`model.compute_dtype`). Their operands are cast to it inside the block and they accumulate and
+return float32, so parameters, recurrent states, LayerNorm statistics, gate nonlinearities and
+softmaxes stay float32 whatever the compute dtype; with float32 the casts are no-ops.
+
 Why a custom VJP for convolutions: on XLA CPU, the autodiff gradient of a convolution inside a
 `lax.scan` body keeps non-canonical dimension layouts and runs 30-50x slower than the same code
 unrolled (jax-ml/jax#12868). `conv2d` computes the same function and the same gradients, but its
@@ -36,6 +41,7 @@ def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
 
 
 def _conv(x, w, stride, padding, lhs_dilation=(1, 1), rhs_dilation=(1, 1)):
+    """float32-accumulating convolution of operands of one dtype."""
     return lax.conv_general_dilated(
         x,
         w,
@@ -44,6 +50,7 @@ def _conv(x, w, stride, padding, lhs_dilation=(1, 1), rhs_dilation=(1, 1)):
         lhs_dilation=lhs_dilation,
         rhs_dilation=rhs_dilation,
         dimension_numbers=DIMENSIONS,
+        preferred_element_type=jnp.float32,
     )
 
 
@@ -51,8 +58,9 @@ def _conv(x, w, stride, padding, lhs_dilation=(1, 1), rhs_dilation=(1, 1)):
 def conv2d(x: jax.Array, w: jax.Array, stride: int, padding: Padding) -> jax.Array:
     """Cross-correlation `[B, H, W, C] * [kh, kw, C, O] -> [B, Ho, Wo, O]` with explicit padding.
 
-    `padding` is `((top, bottom), (left, right))`. Gradients equal autodiff's exactly; see the
-    module docstring for why they are written by hand.
+    `padding` is `((top, bottom), (left, right))`. x and w share a dtype (float32 or bfloat16);
+    the output is float32. Gradients equal autodiff's exactly; see the module docstring for why
+    they are written by hand.
     """
     return _conv(x, w, stride, padding)
 
@@ -63,33 +71,40 @@ def _conv2d_fwd(x, w, stride, padding):
 
 def _conv2d_bwd(stride, padding, residuals, g):
     x, w = residuals
+    g = g.astype(x.dtype)  # both backward convolutions compute in the forward's dtype
     kh, kw = w.shape[:2]
     (pt, pb), (pl, pr) = padding
-    xp = jnp.pad(x, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
-    _, hp, wp, _ = xp.shape
+    _, h, wd, _ = x.shape
     _, ho, wo, _ = g.shape
+    # Rows/columns of the padded input that no output reads (a stride that overshoots).
+    extra_h = h + pt + pb - (stride * (ho - 1) + kh)
+    extra_w = wd + pl + pr - (stride * (wo - 1) + kw)
     # dw[a, b, c, o] = sum_{n, i, j} xp[n, s*i + a, s*j + b, c] * g[n, i, j, o]: a VALID conv with
-    # channels as batch, batch as features and g as an rhs-dilated kernel.
+    # channels as batch, batch as features and g as an rhs-dilated kernel. xp is padded (or
+    # cropped) to exactly the rows the outputs read, so the result is exactly [C, kh, kw, O].
+    xp = lax.pad(
+        x,
+        jnp.zeros((), x.dtype),
+        ((0, 0, 0), (pt, pb - extra_h, 0), (pl, pr - extra_w, 0), (0, 0, 0)),
+    )
     dw = _conv(
         xp.transpose(3, 1, 2, 0),
         g.transpose(1, 2, 0, 3),
         1,
         ((0, 0), (0, 0)),
         rhs_dilation=(stride, stride),
-    )
-    dw = dw[:, :kh, :kw, :].transpose(1, 2, 0, 3)
-    # dx: correlate the lhs-dilated cotangent with the flipped, in/out-swapped kernel, then crop
-    # away the forward padding.
-    extra_h = hp - (stride * (ho - 1) + kh)
-    extra_w = wp - (stride * (wo - 1) + kw)
-    dxp = _conv(
+    ).transpose(1, 2, 0, 3)
+    dw = dw.astype(w.dtype)
+    # dx: correlate the lhs-dilated cotangent with the flipped, in/out-swapped kernel. The
+    # padding is the forward one transposed, so the output is exactly x's size: a padded-then-
+    # cropped convolution computes rows that are thrown away and runs ~1.3x slower on XLA CPU.
+    dx = _conv(
         g,
         jnp.flip(w, (0, 1)).transpose(0, 1, 3, 2),
         1,
-        ((kh - 1, kh - 1 + extra_h), (kw - 1, kw - 1 + extra_w)),
+        ((kh - 1 - pt, kh - 1 + extra_h - pb), (kw - 1 - pl, kw - 1 + extra_w - pr)),
         lhs_dilation=(stride, stride),
-    )
-    dx = dxp[:, pt : pt + x.shape[1], pl : pl + x.shape[2], :]
+    ).astype(x.dtype)
     return dx, dw
 
 
@@ -119,18 +134,19 @@ def init_conv(
     return params
 
 
-def conv(params: dict, x: jax.Array, stride: int = 1) -> jax.Array:
-    """TF "SAME" convolution `[B, H, W, I] -> [B, ceil(H/s), ceil(W/s), O]` (+ bias if present)."""
+def conv(params: dict, x: jax.Array, stride: int = 1, dtype=jnp.float32) -> jax.Array:
+    """TF "SAME" convolution `[B, H, W, I] -> [B, ceil(H/s), ceil(W/s), O]` (+ bias if present),
+    computed in `dtype`, float32 out."""
     kh, kw = params["kernel"].shape[:2]
     padding = (same_padding(x.shape[1], kh, stride), same_padding(x.shape[2], kw, stride))
-    y = conv2d(x, params["kernel"], stride, padding)
+    y = conv2d(x.astype(dtype), params["kernel"].astype(dtype), stride, padding)
     if "bias" in params:
         y = y + params["bias"]
     return y
 
 
-def conv_transpose2x(params: dict, x: jax.Array) -> jax.Array:
-    """3x3 stride-2 "SAME" transposed convolution `[B, H, W, I] -> [B, 2H, 2W, O]`.
+def conv_transpose2x(params: dict, x: jax.Array, dtype=jnp.float32) -> jax.Array:
+    """3x3 stride-2 "SAME" transposed convolution `[B, H, W, I] -> [B, 2H, 2W, O]` in `dtype`.
 
     Same function as TF `conv2d_transpose` and `lax.conv_transpose(..., "SAME",
     transpose_kernel=True)`: out[2i + a, 2j + b] += x[i, j] @ kernel[a, b] for a, b in 0..2,
@@ -140,7 +156,8 @@ def conv_transpose2x(params: dict, x: jax.Array) -> jax.Array:
     Written as four stride-1 phase convolutions: even output rows take taps a = 2 (from row i-1)
     and a = 0 (row i), odd rows take a = 1; likewise for columns. The outputs interleave by reshape.
     """
-    w = params["kernel"]
+    w = params["kernel"].astype(dtype)
+    x = x.astype(dtype)
     taps = {0: jnp.stack([w[2], w[0]]), 1: w[1:2]}  # per phase: kernel rows, by input offset -1, 0
     pads = {0: (1, 0), 1: (0, 0)}
     phases = []
@@ -187,15 +204,23 @@ def conv_lstm_zero_state(batch: int, height: int, width: int, channels: int):
     return zeros, zeros
 
 
-def conv_lstm(params: dict, x: jax.Array, state, epsilon: float, forget_bias: float = 1.0):
+def conv_lstm(
+    params: dict,
+    x: jax.Array,
+    state,
+    epsilon: float,
+    forget_bias: float = 1.0,
+    dtype=jnp.float32,
+):
     """One ConvLSTM step (Finn et al.'s `basic_conv_lstm_cell`).
 
     x `[B, H, W, I]`, state (c, h) `[B, H, W, C]`. Gates i, j, f, o from a 5x5 SAME conv of
-    concat([x, h]); c' = c sigmoid(f + 1) + sigmoid(i) tanh(j), h' = tanh(c') sigmoid(o).
-    Returns (LayerNorm(h'), (c', h')): the recurrent h stays un-normalised.
+    concat([x, h]) (computed in `dtype`); c' = c sigmoid(f + 1) + sigmoid(i) tanh(j),
+    h' = tanh(c') sigmoid(o). Returns (LayerNorm(h'), (c', h')): the recurrent h stays
+    un-normalised; the state is float32.
     """
     c, h = state
-    gates = conv(params["gates"], jnp.concatenate([x, h], axis=-1))
+    gates = conv(params["gates"], jnp.concatenate([x.astype(dtype), h.astype(dtype)], -1), 1, dtype)
     i, j, f, o = jnp.split(gates, 4, axis=-1)
     c_new = c * jax.nn.sigmoid(f + forget_bias) + jax.nn.sigmoid(i) * jnp.tanh(j)
     h_new = jnp.tanh(c_new) * jax.nn.sigmoid(o)
@@ -209,9 +234,18 @@ def init_dense(key: jax.Array, in_features: int, out_features: int) -> dict:
     }
 
 
-def dense(params: dict, x: jax.Array) -> jax.Array:
-    """`[B, I] -> [B, O]`."""
-    return jnp.einsum("bi,io->bo", x, params["kernel"]) + params["bias"]
+def einsum(spec: str, a: jax.Array, b: jax.Array, dtype=jnp.float32) -> jax.Array:
+    """`jnp.einsum(spec, a, b)` on operands cast to `dtype`, returned as float32.
+
+    (XLA:CPU has no bf16 x bf16 -> f32 dot, so a bf16 product is rounded to bf16 before the
+    cast back, as under PyTorch's autocast.)
+    """
+    return jnp.einsum(spec, a.astype(dtype), b.astype(dtype)).astype(jnp.float32)
+
+
+def dense(params: dict, x: jax.Array, dtype=jnp.float32) -> jax.Array:
+    """`[B, I] -> [B, O]`, the matmul in `dtype`, float32 out."""
+    return einsum("bi,io->bo", x, params["kernel"], dtype) + params["bias"]
 
 
 def shifted_windows(x: jax.Array, kernel: int) -> jax.Array:
@@ -240,24 +274,25 @@ def init_cbam(key: jax.Array, channels: int, reduction: int = 16, spatial_kernel
     }
 
 
-def cbam(params: dict, x: jax.Array) -> jax.Array:
+def cbam(params: dict, x: jax.Array, dtype=jnp.float32) -> jax.Array:
     """Convolutional block attention (Woo et al. 2018) on `[B, H, W, C]`, BN-free.
 
     Channel gate Mc = sigmoid(MLP(avgpool x) + MLP(maxpool x)); x' = Mc * x. Spatial gate
     Ms = sigmoid(conv7x7([mean_c x', max_c x']) + b); out = Ms * x'. BN-free so training and
     evaluation compute the same function; the spatial conv is an einsum over shifted windows.
+    The MLP and the spatial einsum compute in `dtype`; pooling and gates stay float32.
     """
     w1, b1 = params["channel_mlp1"]["kernel"], params["channel_mlp1"]["bias"]
     w2, b2 = params["channel_mlp2"]["kernel"], params["channel_mlp2"]["bias"]
     pooled = jnp.stack([jnp.mean(x, axis=(1, 2)), jnp.max(x, axis=(1, 2))])  # [2, B, C]
-    hidden = jax.nn.relu(jnp.einsum("pbc,ch->pbh", pooled, w1) + b1)
-    logits = jnp.einsum("pbh,hc->bc", hidden, w2) + 2 * b2
+    hidden = jax.nn.relu(einsum("pbc,ch->pbh", pooled, w1, dtype) + b1)
+    logits = einsum("pbh,hc->bc", hidden, w2, dtype) + 2 * b2
     x = x * jax.nn.sigmoid(logits)[:, None, None, :]
 
     spatial_kernel = params["spatial"]["kernel"]  # [k, k, 2, 1]
     k = spatial_kernel.shape[0]
     descriptors = jnp.stack([jnp.mean(x, axis=-1), jnp.max(x, axis=-1)], axis=-1)  # [B, H, W, 2]
-    windows = shifted_windows(descriptors, k)  # [B, H, W, k*k, 2]
+    windows = shifted_windows(descriptors.astype(dtype), k)  # [B, H, W, k*k, 2]
     weights = spatial_kernel.reshape(k * k, 2)
-    gate = jnp.einsum("bhwkc,kc->bhw", windows, weights) + params["spatial"]["bias"][0]
+    gate = einsum("bhwkc,kc->bhw", windows, weights, dtype) + params["spatial"]["bias"][0]
     return x * jax.nn.sigmoid(gate)[..., None]

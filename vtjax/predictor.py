@@ -108,20 +108,23 @@ def _zero_stage_states(stages, batch, size, in_channels, width, skips=None) -> d
     }
 
 
-def _run_stages(params, stages, x, states, epsilon, skips=None):
-    """Applies a stage list. Returns (output, new LSTM states, outputs of the conv stages)."""
+def _run_stages(params, stages, x, states, epsilon, dtype, skips=None):
+    """Applies a stage list (convolutions in `dtype`). Returns (output, new LSTM states,
+    outputs of the conv stages)."""
     new_states, conv_outputs = {}, {}
     for kind, name, _, _, normed in stages:
         if kind == "lstm":
-            x, new_states[name] = layers.conv_lstm(params[name], x, states[name], epsilon)
+            x, new_states[name] = layers.conv_lstm(
+                params[name], x, states[name], epsilon, dtype=dtype
+            )
             continue
         if kind == "skip":
             x = jnp.concatenate([x, skips[name]], axis=-1)
             continue
         if kind == "conv":
-            x = layers.conv(params[name], x, stride=2)
+            x = layers.conv(params[name], x, stride=2, dtype=dtype)
         else:
-            x = layers.conv_transpose2x(params[name], x)
+            x = layers.conv_transpose2x(params[name], x, dtype)
         if normed:
             x = layers.layer_norm(params[name + "_norm"], x, epsilon)
         x = jax.nn.relu(x)
@@ -217,9 +220,10 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
     """
     model = config.model
     eps = model.layer_norm_epsilon
+    dtype = jnp.dtype(model.compute_dtype)
     new_state = {}
     target_latent, new_state["target_encoder"], skips = _run_stages(
-        params["target_encoder"], TARGET_ENCODER, frame, state["target_encoder"], eps
+        params["target_encoder"], TARGET_ENCODER, frame, state["target_encoder"], eps, dtype
     )
     fused = target_latent
     if model.condition != "none":
@@ -229,29 +233,31 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
             condition_frame,
             state["condition_encoder"],
             eps,
+            dtype,
         )
         fused = jnp.concatenate([target_latent, condition_latent], axis=-1)
     if model.fusion == "conv":
-        fused = jax.nn.relu(layers.conv(params["fusion"]["conv"], fused))
+        fused = jax.nn.relu(layers.conv(params["fusion"]["conv"], fused, dtype=dtype))
     elif model.fusion == "convlstm_cbam":
         fused, new_state["fusion"], _ = _run_stages(
-            params["fusion"], _fusion_stages(model), fused, state["fusion"], eps
+            params["fusion"], _fusion_stages(model), fused, state["fusion"], eps, dtype
         )
-        fused = layers.cbam(params["fusion"]["cbam"], fused)
+        fused = layers.cbam(params["fusion"]["cbam"], fused, dtype)
     if model.use_action:
         b, h, w, _ = fused.shape
         tiled = jnp.broadcast_to(action[:, None, None, :], (b, h, w, action.shape[-1]))
         fused = jnp.concatenate([fused, tiled], axis=-1)
-    latent = jax.nn.relu(layers.conv(params["bottleneck"], fused))
+    latent = jax.nn.relu(layers.conv(params["bottleneck"], fused, dtype=dtype))
 
     k, n = model.kernel_size, model.num_kernels
-    raw = layers.dense(params["cdna_kernels"], latent.reshape(latent.shape[0], -1))
+    raw = layers.dense(params["cdna_kernels"], latent.reshape(latent.shape[0], -1), dtype)
     kernels = cdna.normalize_kernels(raw.reshape(-1, k, k, n))
-    transformed = cdna.apply_kernels_shifted(frame, kernels)
+    transformed = cdna.apply_kernels_shifted(frame, kernels, dtype)
 
     decoded, new_state["mask_decoder"], _ = _run_stages(
-        params["mask_decoder"], MASK_DECODER, latent, state["mask_decoder"], eps, skips
+        params["mask_decoder"], MASK_DECODER, latent, state["mask_decoder"], eps, dtype, skips
     )
-    masks = jax.nn.softmax(layers.conv(params["mask_decoder"]["logits"], decoded), axis=-1)
+    logits = layers.conv(params["mask_decoder"]["logits"], decoded, dtype=dtype)
+    masks = jax.nn.softmax(logits, axis=-1)
     prediction = cdna.composite(frame, transformed, masks)
     return prediction, new_state, {"masks": masks, "kernels": kernels, "latent": latent}

@@ -10,13 +10,11 @@ argument, so changing it never recompiles.
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 from jax import lax
 
-from vtjax import predictor
+from vtjax import compiler, predictor
 from vtjax.config import Config
 
 
@@ -141,9 +139,8 @@ def loss(
     return jnp.mean(per_step)
 
 
-loss_and_grad = jax.jit(jax.value_and_grad(loss), static_argnames=("config", "context_frames"))
-loss_and_grad.__doc__ = """Jitted (loss, d loss / d params); compiles once per shape and config."""
+loss_and_grad = compiler.jit(jax.value_and_grad(loss), static_argnames=("config", "context_frames"))
+"""Jitted (loss, d loss / d params); compiles once per shape and config."""
 
-jit_rollout = functools.partial(
-    jax.jit, static_argnames=("config", "context_frames", "return_aux")
-)(rollout)
+jit_rollout = compiler.jit(rollout, static_argnames=("config", "context_frames", "return_aux"))
+"""Jitted `rollout` (`config`, `context_frames` and `return_aux` static)."""
