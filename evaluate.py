@@ -1,9 +1,10 @@
 """Evaluate a trained run, or predict a recorded trial without its future frames.
 
-    python evaluate.py --workdir runs/quickstart [--split test] [--occlude]
+    python evaluate.py --workdir runs/quickstart [--split test] [--occlude] [--data PATH]
     python evaluate.py predict --workdir runs/quickstart --trial TRIAL_DIR --out OUT
 
-Exit status: 0 done, 2 missing checkpoint, bad config or bad data, 130 interrupted.
+Exit status: 0 done, 2 missing checkpoint, bad config, bad data or an unwritable output folder,
+130 interrupted.
 """
 
 from __future__ import annotations
@@ -11,8 +12,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from vtjax import checkpoint, data, evaluation, prediction
 from vtjax import config as config_lib
-from vtjax import data, evaluation
+from vtjax import run as run_lib
 
 
 def parse_evaluate(argv: list[str]) -> argparse.Namespace:
@@ -27,6 +29,11 @@ def parse_evaluate(argv: list[str]) -> argparse.Namespace:
     )
     parser.add_argument(
         "--out", help="output folder (default WORKDIR/eval/, WORKDIR/eval-SPLIT/ for other splits)"
+    )
+    parser.add_argument(
+        "--data",
+        metavar="PATH",
+        help="the run's dataset (the folder with dataset.json), when it moved since training",
     )
     return parser.parse_args(argv)
 
@@ -49,14 +56,24 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if argv[:1] == ["predict"]:
             args = parse_predict(argv[1:])
-            predictions = evaluation.predict(args.workdir, args.trial, args.out, steps=args.steps)
+            predictions = prediction.predict(args.workdir, args.trial, args.out, steps=args.steps)
             print(f"wrote {len(predictions)} predicted frames to {args.out}/")
         else:
             args = parse_evaluate(argv)
             evaluation.evaluate(
-                args.workdir, split=args.split, occlude=args.occlude or None, out=args.out
+                args.workdir,
+                split=args.split,
+                occlude=args.occlude or None,
+                out=args.out,
+                data_root=args.data,
             )
-    except (FileNotFoundError, config_lib.ConfigError, data.DataError) as err:
+    except (
+        FileNotFoundError,
+        config_lib.ConfigError,
+        data.DataError,
+        run_lib.RunDirError,
+        checkpoint.CheckpointError,
+    ) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,9 +1,12 @@
-"""Train one experiment; resumes automatically when the run directory holds a checkpoint.
+"""Train one experiment, then score its best checkpoint on the test split; resumes
+automatically when the run directory holds a checkpoint.
 
     python train.py --config configs/quickstart --workdir runs/quickstart
     python train.py --config configs/vision_tactile_action --workdir runs/vta --set train.steps=500
 
-Exit status: 0 done, 1 non-finite loss, 2 bad config/run directory/data, 130 interrupted (saved).
+The final evaluation prints the table and writes WORKDIR/eval/ as `evaluate.py --workdir
+WORKDIR` does (`--no-eval` skips it). Exit status: 0 done, 1 non-finite loss, 2 bad config, run
+directory, data or disk, 130 interrupted (saved).
 """
 
 from __future__ import annotations
@@ -11,8 +14,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from vtjax import checkpoint, data, evaluation, lock, training
 from vtjax import config as config_lib
-from vtjax import data, training
+from vtjax import run as run_lib
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -32,6 +36,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         action="store_true",
         help="start afresh in a used --workdir: its old contents move to WORKDIR.old-N",
     )
+    parser.add_argument(
+        "--no-eval",
+        action="store_true",
+        help="skip the final evaluation of the best checkpoint on the test split",
+    )
     return parser.parse_args(argv)
 
 
@@ -40,17 +49,24 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = config_lib.load(args.config, args.set)
         result = training.train(config, args.workdir, overwrite=args.overwrite)
-    except (config_lib.ConfigError, training.RunDirError, data.DataError) as err:
+        if result.status == "interrupted":
+            return 130
+        best = "n/a" if result.best_val_mae is None else f"{result.best_val_mae:.4f}"
+        print(f"trained to step {result.step}; best validation MAE {best}")
+        if not args.no_eval:
+            evaluation.evaluate(args.workdir)
+    except (
+        config_lib.ConfigError,
+        run_lib.RunDirError,
+        data.DataError,
+        checkpoint.CheckpointError,
+        lock.LockError,
+    ) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except training.NonFiniteLoss as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    if result.status == "interrupted":
-        return 130
-    best = "n/a" if result.best_val_mae is None else f"{result.best_val_mae:.4f}"
-    print(f"trained to step {result.step}; best validation MAE {best}")
-    print(f"next: python evaluate.py --workdir {args.workdir}")
     return 0
 
 

@@ -13,7 +13,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from vtjax import config as config_lib
 from vtjax import data
+from vtjax import run as run_lib
 
 
 def measure(size: int, trials: int, workers: int, batches: int, root: Path) -> dict:
@@ -21,12 +23,13 @@ def measure(size: int, trials: int, workers: int, batches: int, root: Path) -> d
     start = time.perf_counter()
     data.synthesize(out, trials=trials, size=size, workers=workers, progress=False)
     generate = time.perf_counter() - start
+    config = config_lib.from_dict(
+        {"data": {"root": str(out), "image_size": size, "prefetch": 2}, "train": {"batch_size": 8}}
+    )
     start = time.perf_counter()
-    ds = data.load_dataset(out, image_size=size)
+    run_data = run_lib.setup_data(config)  # load, split, action statistics
     load = time.perf_counter() - start
-    splits = data.split_trials(ds)
-    stats = data.action_stats(ds, splits["train"])
-    it = data.WindowIterator(ds, splits["train"], stats, batch_size=8, prefetch=2)
+    it = run_lib.train_iterator(config, run_data)
     stream = it.batches()
     next(stream)  # the thread's start-up is not throughput
     start = time.perf_counter()

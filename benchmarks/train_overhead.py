@@ -27,8 +27,9 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 from vtjax import config as config_lib  # noqa: E402
-from vtjax import data, evaluation, train_step, training  # noqa: E402
+from vtjax import run as run_lib  # noqa: E402
 from vtjax import state as state_lib  # noqa: E402
+from vtjax import train_step, training  # noqa: E402
 
 
 def loop_seconds_per_step(config, workdir: pathlib.Path, skip: int) -> float:
@@ -41,19 +42,9 @@ def loop_seconds_per_step(config, workdir: pathlib.Path, skip: int) -> float:
 
 
 def train_iterator(config):
-    dataset = evaluation.load_data(config, evaluation.dataset_root(config))
-    splits = training.split(config, dataset)
-    stats = data.action_stats(dataset, splits["train"])
-    iterator = data.WindowIterator(
-        dataset,
-        splits["train"],
-        stats,
-        seq_len=config.data.seq_len,
-        stride=config.data.stride,
-        batch_size=config.train.batch_size,
-        prefetch=0,
-    )
-    return iterator
+    """The training batches of the run layer, without the prefetch thread."""
+    config = config_lib.replace(config, data={"prefetch": 0})
+    return run_lib.train_iterator(config, run_lib.setup_data(config))
 
 
 def host_seconds_per_step(config, repeats: int = 20) -> float:

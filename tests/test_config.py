@@ -107,6 +107,10 @@ def test_unknown_key_in_a_file(tmp_path):
         ("data.occlude=1", "data.occlude: expected true or false"),
         ("model.width=wide", "model.width: expected a number"),
         ("data.split_ratio=[1,2]", "data.split_ratio: expected 3 values"),
+        ("train.learning_rate=Infinity", "train.learning_rate: expected a finite number"),
+        ("train.learning_rate=NaN", "train.learning_rate: expected a finite number"),
+        ("model.width=1e999", "model.width: expected a finite number"),
+        ("data.occlusion_box=[0, 0, NaN, 1]", "data.occlusion_box: expected a finite number"),
     ],
 )
 def test_wrong_types_say_what_was_expected(override, expected):
@@ -124,6 +128,7 @@ def test_wrong_types_say_what_was_expected(override, expected):
         ),
         (["train.context_frames=15"], "must be in 1..data.seq_len-1"),
         (["data.image_size=60"], "multiple of 8"),
+        (["data.image_size=8"], "at least 16 .SSIM's 11x11 window"),
         (["model.fusion=attention"], "choose one of"),
     ],
 )
@@ -140,3 +145,41 @@ def test_train_cli_reports_config_errors_without_a_traceback(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "unknown section 'x'" in err
     assert not (tmp_path / "run").exists()  # nothing is created for a bad config
+
+
+def test_the_smallest_image_size_trains_and_is_scored(tmp_path):
+    """16 pixels: the smallest multiple of 8 that holds SSIM's 11x11 window runs through the
+    encoder, the CDNA head and SSIM."""
+    import jax
+    import numpy as np
+
+    from vtjax import metrics, model
+
+    assert config_lib.min_image_size() == 16
+    config = load(CONFIGS / "quickstart.json", "data.image_size=16", "model.width=0.125")
+    params = model.init_params(config, jax.random.key(0))
+    frames = np.random.default_rng(0).random((1, 3, 16, 16, 3), np.float32)
+    batch = {"vision": frames, "tactile": frames, "action": np.zeros((1, 3, 6), np.float32)}
+    predictions = model.rollout(params, config, batch, context_frames=1)
+    assert predictions.shape == (1, 2, 16, 16, 3)
+    assert np.all(np.isfinite(metrics.ssim(predictions, frames[:, 1:])))
+    with pytest.raises(ValueError, match="at least 11x11"):
+        metrics.ssim(frames[..., :8, :8, :], frames[..., :8, :8, :])
+
+
+def test_marked_fields_decide_what_resume_may_change_and_what_compiles_alike():
+    from vtjax import state
+
+    resumable = config_lib.resumable()
+    assert {"train.steps", "train.log_every", "train.devices", "name"} <= resumable
+    assert not {"train.learning_rate", "train.seed", "model.width"} & resumable
+    base = load(CONFIGS / "quickstart.json")
+    # bookkeeping and host-only fields share the compiled code; the others do not
+    for override in ("train.steps=7", "train.seed=3", "eval.num_samples=1", "data.prefetch=0"):
+        assert state.compile_key(load(CONFIGS / "quickstart.json", override)) == state.compile_key(
+            base
+        ), override
+    for override in ("train.learning_rate=0.01", "model.width=0.5", "train.devices=2"):
+        assert state.compile_key(load(CONFIGS / "quickstart.json", override)) != state.compile_key(
+            base
+        ), override

@@ -14,8 +14,9 @@ from _run_helpers import ROOT, load_cli, overrides
 from PIL import Image
 from skimage.metrics import structural_similarity
 
-from vtjax import checkpoint, data, evaluation, model
+from vtjax import checkpoint, data, model, prediction, scores
 from vtjax import config as config_lib
+from vtjax import run as run_lib
 
 STEPS = 5  # seq_len 6 of the test config
 FILES = ("metrics.json", "per_step.csv", "per_step.png", "samples.png")
@@ -121,7 +122,7 @@ def test_copy_last_frame_equals_an_independent_computation(evaluated, run_meta):
 
 def test_model_scores_equal_a_direct_rollout_of_the_best_checkpoint(evaluated, trained, run_meta):
     _, report = evaluated
-    params, config, _, kind = evaluation.restore_run(trained)
+    params, config, _, kind = run_lib.restore_best(trained)
     assert kind == "best"
     stats = data.ActionStats.from_dict(run_meta["action_stats"])
     windows = list(split_windows(run_meta))
@@ -176,26 +177,26 @@ def test_occluded_evaluation_adds_inside_and_outside_scores(trained, run_meta):
 def test_region_scores_against_numpy_and_skimage():
     rng = np.random.default_rng(0)
     truth = rng.random((1, 1, 24, 24, 3)).astype(np.float32)
-    prediction = np.clip(truth + 0.1 * rng.standard_normal(truth.shape), 0, 1).astype(np.float32)
+    predicted = np.clip(truth + 0.1 * rng.standard_normal(truth.shape), 0, 1).astype(np.float32)
     mask = np.zeros((1, 1, 24, 24, 1), np.float32)
     mask[..., 4:16, 6:20, :] = 1
-    scores = jax.device_get(evaluation.region_scores(prediction, truth, mask))
-    error = np.abs(prediction - truth)[0, 0]
+    region = jax.device_get(scores.region_scores(predicted, truth, mask))
+    error = np.abs(predicted - truth)[0, 0]
     inside = mask[0, 0, ..., 0] > 0
-    assert scores["mae_inside"][0, 0] == pytest.approx(error[inside].mean(), rel=1e-5)
-    assert scores["mae_outside"][0, 0] == pytest.approx(error[~inside].mean(), rel=1e-5)
-    mse = np.square(prediction - truth)[0, 0][inside].mean()
-    assert scores["psnr_inside"][0, 0] == pytest.approx(10 * np.log10(1 / mse), rel=1e-5)
-    _, ssim_full = skimage_ssim(prediction[0, 0].astype(np.float64), truth[0, 0], full=True)
+    assert region["mae_inside"][0, 0] == pytest.approx(error[inside].mean(), rel=1e-5)
+    assert region["mae_outside"][0, 0] == pytest.approx(error[~inside].mean(), rel=1e-5)
+    mse = np.square(predicted - truth)[0, 0][inside].mean()
+    assert region["psnr_inside"][0, 0] == pytest.approx(10 * np.log10(1 / mse), rel=1e-5)
+    _, ssim_full = skimage_ssim(predicted[0, 0].astype(np.float64), truth[0, 0], full=True)
     valid = ssim_full[5:-5, 5:-5]  # positions whose whole window fits
     centre = inside[5:-5, 5:-5]
-    assert scores["ssim_inside"][0, 0] == pytest.approx(valid[centre].mean(), abs=1e-4)
-    assert scores["ssim_outside"][0, 0] == pytest.approx(valid[~centre].mean(), abs=1e-4)
+    assert region["ssim_inside"][0, 0] == pytest.approx(valid[centre].mean(), abs=1e-4)
+    assert region["ssim_outside"][0, 0] == pytest.approx(valid[~centre].mean(), abs=1e-4)
 
 
 def test_shuffled_actions_permute_each_sequence_in_time():
     actions = jnp.arange(2 * 9 * 3, dtype=jnp.float32).reshape(2, 9, 3)
-    shuffled = np.asarray(evaluation.shuffle_actions(actions, jax.random.PRNGKey(0)))
+    shuffled = np.asarray(scores.shuffle_actions(actions, jax.random.PRNGKey(0)))
     for original, permuted in zip(np.asarray(actions), shuffled, strict=True):
         assert sorted(map(tuple, permuted)) == sorted(map(tuple, original))  # whole rows move
         assert not np.array_equal(permuted, original)
@@ -203,7 +204,7 @@ def test_shuffled_actions_permute_each_sequence_in_time():
 
 def test_copy_last_frame_repeats_the_last_context_frame():
     frames = jnp.arange(6, dtype=jnp.float32).reshape(1, 6, 1, 1, 1)
-    copied = np.asarray(evaluation.copy_last_frame(frames, context_frames=3)).ravel()
+    copied = np.asarray(scores.copy_last_frame(frames, context_frames=3)).ravel()
     np.testing.assert_array_equal(copied, [0, 1, 2, 2, 2])  # predicts frames 1..5
 
 
@@ -224,7 +225,7 @@ def test_predict_reads_no_future_frame(trained, run_meta, tmp_path):
     clean = np.stack(
         [np.asarray(Image.open(p)) for p in sorted((tmp_path / "clean").glob("pred_*.png"))]
     )
-    noisy = evaluation.predict(trained, copy / name, tmp_path / "noisy")
+    noisy = prediction.predict(trained, copy / name, tmp_path / "noisy")
     np.testing.assert_array_equal(clean, (noisy * 255 + 0.5).astype(np.uint8))
     assert noisy.shape == (len(frames) - 1, 32, 32, 3)
     pngs = sorted((tmp_path / "clean").glob("pred_*.png"))

@@ -29,8 +29,9 @@ torch = pytest.importorskip("torch")
 # other down by up to 100x.
 torch.set_num_threads(1)
 
-from vtjax import cdna, convert, evaluation, layers, model, torch_ref  # noqa: E402
+from vtjax import cdna, convert, layers, model, torch_ref  # noqa: E402
 from vtjax import config as config_lib  # noqa: E402
+from vtjax import run as run_lib  # noqa: E402
 from vtjax.rollout import ground_truth_mask  # noqa: E402
 
 B, T, SIZE = 2, 15, 32
@@ -588,7 +589,7 @@ def test_cli_from_torch_makes_a_run_that_evaluate_scores_and_to_torch_gives_it_b
     command = ["from-torch", str(tmp_path / "model.pt"), "--config", "configs/quickstart"]
     assert convert.main([*command, "--workdir", str(run), *set_args]) == 0
 
-    params, restored, meta, _ = evaluation.restore_run(run)
+    params, restored, meta, _ = run_lib.restore_best(run)
     assert restored == config and meta["step"] == 0
     for path, value in jax.tree.leaves_with_path(convert.params_from_torch(state_dict, config)):
         np.testing.assert_array_equal(leaf(params, path), value)
@@ -603,4 +604,4 @@ def test_cli_from_torch_makes_a_run_that_evaluate_scores_and_to_torch_gives_it_b
         assert torch.equal(checkpoint["state_dict"][key], value), key
     # and back again: the stored config and statistics make --config unnecessary
     assert convert.main(["from-torch", str(back), "--workdir", str(tmp_path / "again")]) == 0
-    assert evaluation.restore_run(tmp_path / "again")[2]["action_stats"] == meta["action_stats"]
+    assert run_lib.restore_best(tmp_path / "again")[2]["action_stats"] == meta["action_stats"]

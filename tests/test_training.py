@@ -12,6 +12,7 @@ from _run_helpers import ROOT, load_cli, overrides, rows, tiny_config
 
 from vtjax import checkpoint, data, train_step, training
 from vtjax import config as config_lib
+from vtjax import run as run_lib
 
 # 4 windows per trial, 16 in the train split: 4 steps per epoch, so 6-step runs cross an epoch
 # (the Ctrl-C test stops exactly on the boundary).
@@ -140,28 +141,31 @@ def test_a_non_finite_loss_stops_and_leaves_the_last_checkpoint_untouched(
     code = train_cli.main([*args, "--set", *overrides(synthetic, **EPOCH)])
     assert code == 1
     message = capsys.readouterr().err
-    assert "at step 5" in message and "checkpoint (step 3) is untouched" in message
+    assert "at step 5" in message and "checkpoint of step 3" in message
+    assert "checksum verified" in message  # the run started from step 3 and read it back intact
     assert digest(run / "checkpoints") == before
     assert [r["step"] for r in rows(run)] == [1, 2, 3, 4]
 
 
 def test_a_workdir_with_another_config_is_refused_and_nothing_is_deleted(tmp_path, synthetic):
     run = tmp_path / "run"
-    training.prepare_workdir(run, config(synthetic), overwrite=False)
+    (run / "checkpoints" / "latest" / "3").mkdir(parents=True)  # stands for a trained step
+    (run / "config.json").write_text(json.dumps(config_lib.to_dict(config(synthetic))))
     (run / "metrics.jsonl").write_text('{"step": 1}\n')  # stands for an earlier run's outputs
-    # training longer, or logging differently, is a resumption of the same run
-    training.prepare_workdir(run, config(synthetic, train__steps=60), overwrite=False)
+    # training longer, logging differently or on other devices resumes the same run
+    longer = config(synthetic, train__steps=60, train__log_every=2, train__devices=1)
+    run_lib.check_workdir(run, longer)
     changed = config(synthetic, train__learning_rate=0.01, model__fusion="conv")
-    with pytest.raises(training.RunDirError) as err:
-        training.prepare_workdir(run, changed, overwrite=False)
+    with pytest.raises(run_lib.RunDirError) as err:
+        run_lib.check_workdir(run, changed)
     message = str(err.value)
     assert "train.learning_rate: 0.001 -> 0.01" in message
     assert 'model.fusion: "convlstm_cbam" -> "conv"' in message and "--overwrite" in message
     assert (run / "metrics.jsonl").exists()
-    training.prepare_workdir(run, changed, overwrite=True)
+    run_lib.archive_used(run)
     assert (tmp_path / "run.old-1" / "metrics.jsonl").read_text() == '{"step": 1}\n'
-    assert not (run / "metrics.jsonl").exists()
-    assert json.loads((run / "config.json").read_text()) == config_lib.to_dict(changed)
+    assert (tmp_path / "run.old-1" / "checkpoints" / "latest" / "3").is_dir()
+    assert not run.exists()
 
 
 def test_a_folder_that_is_not_a_run_is_not_used(tmp_path, synthetic, capsys):

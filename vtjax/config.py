@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import pathlib
 import types
 import typing
@@ -28,6 +29,18 @@ class ConfigError(ValueError):
     """A config file, key or value is invalid; the message says which and what is valid."""
 
 
+# What a field may change, marked on the fields that do not change everything (unmarked fields
+# change the numbers of every step and the compiled code):
+BOOKKEEPING = "bookkeeping"  # neither: run length, logging, checkpoint cadence, prefetching, name
+HOST = "host"  # the numbers, but no compiled function reads it: seeds, data selection, reports
+PLACEMENT = "placement"  # where the steps run, not what they compute (up to float rounding)
+MARK = "vtjax"  # the key of the mark in a field's metadata
+
+
+def _marked(default: Any, mark: str) -> Any:
+    return dataclasses.field(default=default, metadata={MARK: mark})
+
+
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     """Where the trials come from and how windows are cut.
@@ -37,20 +50,20 @@ class DataConfig:
     contact box from `state.csv`.
     """
 
-    root: str = ""
+    root: str = _marked("", HOST)
     image_size: int = 64
     seq_len: int = 15
     stride: int = 1
-    split_ratio: tuple[int, int, int] = (40, 15, 5)
-    split_seed: int = 0
-    skip_defective: bool = False
+    split_ratio: tuple[int, int, int] = _marked((40, 15, 5), HOST)
+    split_seed: int = _marked(0, HOST)
+    skip_defective: bool = _marked(False, HOST)
     occlude: bool = False
     occlusion_box: tuple[float, ...] = ()
-    prefetch: int = 2
-    synthetic_dir: str = "data/synthetic"
-    synthetic_trials: int = 60
-    synthetic_objects: str = "screw"
-    synthetic_seed: int = 0
+    prefetch: int = _marked(2, BOOKKEEPING)
+    synthetic_dir: str = _marked("data/synthetic", HOST)
+    synthetic_trials: int = _marked(60, HOST)
+    synthetic_objects: str = _marked("screw", HOST)
+    synthetic_seed: int = _marked(0, HOST)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,32 +101,32 @@ class TrainConfig:
     the run, N on the first N.
     """
 
-    steps: int = 2000
+    steps: int = _marked(2000, BOOKKEEPING)
     batch_size: int = 8
-    seed: int = 0
+    seed: int = _marked(0, HOST)
     learning_rate: float = 1e-3
     context_frames: int = 4
     schedule: str = "none"
     schedule_k: float = 900.0
     loss_after_context: bool = False
-    log_every: int = 10
-    eval_every: int = 500
-    eval_batches: int = 8
-    checkpoint_every: int = 500
-    max_to_keep: int = 2
-    devices: int = 0
+    log_every: int = _marked(10, BOOKKEEPING)
+    eval_every: int = _marked(500, BOOKKEEPING)
+    eval_batches: int = _marked(8, BOOKKEEPING)
+    checkpoint_every: int = _marked(500, BOOKKEEPING)
+    max_to_keep: int = _marked(2, BOOKKEEPING)
+    devices: int = _marked(0, PLACEMENT)
 
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     """Evaluation protocol: only frame 0 is ground truth by default, as in the paper."""
 
-    split: str = "test"
+    split: str = _marked("test", HOST)
     context_frames: int = 1
-    batch_size: int = 8
-    num_samples: int = 4
-    error_thresholds: tuple[int, ...] = (15, 20)
-    seed: int = 0
+    batch_size: int = _marked(8, HOST)
+    num_samples: int = _marked(4, HOST)
+    error_thresholds: tuple[int, ...] = _marked((15, 20), HOST)
+    seed: int = _marked(0, HOST)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,7 +137,7 @@ class Config:
     model: ModelConfig = ModelConfig()
     train: TrainConfig = TrainConfig()
     eval: EvalConfig = EvalConfig()
-    name: str = ""
+    name: str = _marked("", BOOKKEEPING)
 
     def __post_init__(self) -> None:
         validate(self)
@@ -136,6 +149,42 @@ SECTIONS = {
     "train": TrainConfig,
     "eval": EvalConfig,
 }
+
+
+def marked(*marks: str) -> frozenset[str]:
+    """Dotted names (`"train.steps"`, `"name"`) of the fields carrying one of `marks`."""
+    out = {f.name for f in dataclasses.fields(Config) if f.metadata.get(MARK) in marks}
+    for section, cls in SECTIONS.items():
+        out |= {
+            f"{section}.{f.name}" for f in dataclasses.fields(cls) if f.metadata.get(MARK) in marks
+        }
+    return frozenset(out)
+
+
+def resumable() -> frozenset[str]:
+    """The fields a resumed run may change: they leave the numbers of the steps taken alone."""
+    return marked(BOOKKEEPING, PLACEMENT)
+
+
+def reset(config: Config, *marks: str) -> Config:
+    """`config` with every field carrying one of `marks` back at its default."""
+
+    def defaults(obj) -> dict:
+        return {f.name: f.default for f in dataclasses.fields(obj) if f.metadata.get(MARK) in marks}
+
+    sections = {
+        name: dataclasses.replace(getattr(config, name), **defaults(cls))
+        for name, cls in SECTIONS.items()
+    }
+    return dataclasses.replace(config, **sections, **defaults(Config))
+
+
+def min_image_size() -> int:
+    """The smallest `data.image_size`: a multiple of 8 (three stride-2 encoder stages) that
+    holds SSIM's window."""
+    from vtjax.metrics import SSIM_WINDOW
+
+    return -(-SSIM_WINDOW // 8) * 8
 
 
 def _fail(condition: bool, message: str) -> None:
@@ -170,8 +219,9 @@ def validate(config: Config) -> None:
         f"model.compute_dtype={m.compute_dtype!r}: choose one of {COMPUTE_DTYPES}",
     )
     _fail(
-        d.image_size >= 8 and d.image_size % 8 == 0,
-        f"data.image_size={d.image_size}: must be a multiple of 8 (three stride-2 encoder stages)",
+        d.image_size >= min_image_size() and d.image_size % 8 == 0,
+        f"data.image_size={d.image_size}: must be a multiple of 8 (three stride-2 encoder stages) "
+        f"and at least {min_image_size()} (SSIM's 11x11 window)",
     )
     _fail(d.seq_len >= 2, "data.seq_len must be >= 2 (one input frame and one prediction)")
     _fail(d.stride >= 1, "data.stride must be >= 1")
@@ -255,7 +305,10 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
-        return float(value)
+        number = float(value) if abs(value) < 2**1023 else math.inf
+        if not math.isfinite(number):  # JSON's Infinity and NaN, or an integer beyond float
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+        return number
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{where}: expected a string, got {value!r}")

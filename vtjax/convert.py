@@ -304,40 +304,36 @@ def write_run(
 ) -> pathlib.Path:
     """Writes `params` as the latest checkpoint of a new vtjax run directory.
 
-    The layout is the one `vtjax.training` writes (config.json, Orbax checkpoint with the
+    The layout is the one `vtjax.run` opens (config.json, Orbax checkpoint with the
     resolved config, splits and action statistics), so `evaluate.py` scores it and `train.py`
     fine-tunes it (with a fresh Adam state). `action_stats` are those the model was trained with;
     without them they are fitted on the train split, as a new training run would.
     """
-    from vtjax import checkpoint, data, evaluation, training
+    from vtjax import data
+    from vtjax import run as run_lib
     from vtjax import state as state_lib
 
-    workdir = pathlib.Path(workdir)
-    training.prepare_workdir(workdir, config, overwrite)
-    root = evaluation.dataset_root(config)
-    dataset = evaluation.load_data(config, root)
-    splits = training.split(config, dataset)
-    if action_stats is None:
+    stats = None if action_stats is None else data.ActionStats.from_dict(action_stats)
+    if stats is None:
         print("no action statistics in the checkpoint: fitting them on the train split")
-        stats = data.action_stats(dataset, splits["train"])
-    else:
-        stats = data.ActionStats.from_dict(action_stats)
-    # The run's key as state.init_state derives it from train.seed; init_state itself would also
-    # draw a full set of parameters only to discard them.
-    _, rng = jax.random.split(jax.random.PRNGKey(config.train.seed))
-    state = state_lib.TrainState(
-        step=jnp.asarray(step, jnp.int32),
-        params=params,
-        opt_state=state_lib.optimizer(config).init(params),
-        rng=rng,
-    )
-    meta = {
-        **training.run_meta(config, root, splits, stats, step, None, state.rng, None, None),
-        "converted_from": source,
-    }
-    with checkpoint.Checkpoints(workdir, config.train.max_to_keep) as checkpoints:
-        checkpoints.save("latest", step, state, meta)
-    return workdir
+    with run_lib.open_run(config, workdir, overwrite=overwrite, stats=stats) as run:
+        if run.restored is not None:
+            raise run_lib.RunDirError(
+                f"{run.workdir} already holds a trained run (step {run.restored.step}): choose "
+                "another --workdir, or pass --overwrite to move it aside"
+            )
+        # The run's key as state.init_state derives it from train.seed; init_state itself would
+        # also draw a full set of parameters only to discard them.
+        _, rng = jax.random.split(jax.random.PRNGKey(config.train.seed))
+        state = state_lib.TrainState(
+            step=jnp.asarray(step, jnp.int32),
+            params=params,
+            opt_state=state_lib.optimizer(config).init(params),
+            rng=rng,
+        )
+        meta = run_lib.run_meta(config, run.data, step, None, state.rng, None, None)
+        run.checkpoints.save("latest", step, state, {**meta, "converted_from": source})
+        return run.workdir
 
 
 def from_torch(args: argparse.Namespace) -> None:
@@ -364,9 +360,9 @@ def from_torch(args: argparse.Namespace) -> None:
 def to_torch(args: argparse.Namespace) -> None:
     import torch
 
-    from vtjax import evaluation
+    from vtjax import run as run_lib
 
-    params, config, meta, kind = evaluation.restore_run(args.workdir, args.kind)
+    params, config, meta, kind = run_lib.restore_best(args.workdir, args.kind)
     checkpoint = {
         "state_dict": params_to_torch(params, config),
         "config": config_lib.to_dict(config),
@@ -397,13 +393,21 @@ def parse(argv: list[str]) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from vtjax import data, training
+    from vtjax import checkpoint, data, lock
+    from vtjax import run as run_lib
 
     args = parse(sys.argv[1:] if argv is None else argv)
     try:
         (from_torch if args.command == "from-torch" else to_torch)(args)
     # KeyMismatchError and ConfigError are ValueErrors.
-    except (FileNotFoundError, ValueError, data.DataError, training.RunDirError) as err:
+    except (
+        FileNotFoundError,
+        ValueError,
+        data.DataError,
+        run_lib.RunDirError,
+        checkpoint.CheckpointError,
+        lock.LockError,
+    ) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import flax
@@ -10,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from vtjax import config as config_lib
 from vtjax import model
 from vtjax.config import Config
 
@@ -53,20 +53,7 @@ def abstract_state(config: Config) -> TrainState:
 
 
 def compile_key(config: Config) -> Config:
-    """`config` with the fields that no compiled function reads (run length, seed, logging and
-    checkpoint cadence, name, evaluation sizes) reset, so runs that differ only in
-    those share compiled code, e.g. a run and its resumption with a larger `train.steps`."""
-    train = dataclasses.replace(
-        config.train,
-        steps=0,
-        seed=0,
-        log_every=1,
-        eval_every=1,
-        eval_batches=1,
-        checkpoint_every=1,
-        max_to_keep=1,
-    )
-    evaluation = dataclasses.replace(
-        config.eval, split="test", batch_size=1, num_samples=1, error_thresholds=()
-    )
-    return dataclasses.replace(config, name="", train=train, eval=evaluation)
+    """`config` with the fields that no compiled function reads (those marked bookkeeping or
+    host-only in `vtjax.config`) at their defaults, so runs that differ only in those share
+    compiled code, e.g. a run and its resumption with a larger `train.steps`."""
+    return config_lib.reset(config, config_lib.BOOKKEEPING, config_lib.HOST)

@@ -2,82 +2,71 @@
 
     result = vtjax.training.train(vtjax.config.load("quickstart"), "runs/quickstart")
 
-Run directory `DIR`:
+The run directory and its policy (new, resumed, refused, `--overwrite`), the data set-up and
+the lock belong to `vtjax.run`. Metrics rows in `DIR/metrics.jsonl`: `{"split": "train",
+"step", "loss", "grad_norm", "steps_per_s", "time_s"}` every `train.log_every` steps and
+`{"split": "val", "step", "mae", "ssim", "psnr", "copy_last_frame_mae", "windows", "best"}`
+after each validation.
 
-- `DIR/config.json`: the resolved config of the run.
-- `DIR/metrics.jsonl`: one JSON object per line; `{"split": "train", "step", "loss", ...}` every
-  `train.log_every` steps and `{"split": "val", "step", "mae", "ssim", "psnr", ...}` after each
-  validation.
-- `DIR/checkpoints/{latest,best}/<step>/` (see `vtjax.checkpoint`).
+Resume is automatic: when DIR holds an intact checkpoint, the newest one is restored
+(parameters, optimiser state, step, PRNG key, data-iterator position, normalisation statistics,
+splits) and training continues with exactly the losses an uninterrupted run logs (bitwise on
+CPU). A damaged checkpoint is skipped for the one before it (`vtjax.checkpoint`).
 
-Resume is automatic: when DIR holds a checkpoint, the latest one is restored (parameters,
-optimiser state, step, PRNG key, data-iterator position, normalisation statistics, splits) and
-training continues with exactly the losses an uninterrupted run logs (bitwise on CPU). A DIR
-whose saved config differs from the requested one is refused, except for the fields in
-`RESUMABLE` (e.g. a larger `train.steps` trains longer); `overwrite=True` (`--overwrite`)
-instead moves the old DIR aside to `DIR.old-<n>` and starts afresh. Nothing is ever deleted.
-
-A non-finite loss or parameter stops the run with `NonFiniteLoss` naming the step; no
-checkpoint is written after it, so the last good one stays as it was. Ctrl-C (SIGINT) finishes
-the current step, saves a checkpoint and returns; a second Ctrl-C aborts at once.
+A non-finite loss or parameter stops the run with `NonFiniteLoss` naming the step and the
+checkpoint a rerun resumes from; no checkpoint is written after it. A checkpoint or metrics
+write that fails (full disk, permissions) stops the run at once. Ctrl-C (SIGINT) finishes the
+current step, saves a checkpoint and returns; a second Ctrl-C aborts at once.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
-import json
 import math
 import pathlib
 import signal
 import sys
 import threading
 import time
-from typing import Any
 
 import jax
-import numpy as np
 
-from vtjax import checkpoint, data, evaluation, train_step
-from vtjax import config as config_lib
+from vtjax import run as run_lib
+from vtjax import scores, train_step
 from vtjax import state as state_lib
 from vtjax.config import Config
 from vtjax.progress import Progress
-
-# Fields that may change when resuming: they change what is logged or how long training runs,
-# never the numbers of the steps already taken.
-RESUMABLE = frozenset(
-    {
-        "name",
-        "train.steps",
-        "train.log_every",
-        "train.eval_every",
-        "train.eval_batches",
-        "train.checkpoint_every",
-        "train.max_to_keep",
-        "data.prefetch",
-    }
-)
-
-
-class RunDirError(RuntimeError):
-    """The run directory cannot be used as asked; the message says why and what to do."""
+from vtjax.run import RunDirError  # noqa: F401  (callers catch training.RunDirError)
 
 
 class NonFiniteLoss(RuntimeError):
-    """Training produced a NaN or infinite loss or parameter at `step`."""
+    """Training produced a NaN or infinite loss or parameter at `step`; `restore_point` says
+    which checkpoint a rerun resumes from."""
 
-    def __init__(self, step: int, loss: float, last_checkpoint: int | None):
-        self.step, self.loss, self.last_checkpoint = step, loss, last_checkpoint
-        kept = (
-            f"the last good checkpoint (step {last_checkpoint}) is untouched"
-            if last_checkpoint is not None
-            else "no checkpoint had been written yet"
-        )
+    def __init__(self, step: int, loss: float, restore_point: str):
+        self.step, self.loss, self.restore_point = step, loss, restore_point
         super().__init__(
-            f"non-finite training loss ({loss}) or parameters at step {step}; stopped, {kept}. "
-            "Lower train.learning_rate or check the data for NaN/inf values."
+            f"non-finite training loss ({loss}) or parameters at step {step}; stopped without "
+            f"saving. {restore_point} Lower train.learning_rate or check the data for NaN/inf "
+            "values."
         )
+
+
+def restore_point(saved: tuple[int, str] | None, restored) -> str:
+    """Where a rerun resumes, truthfully: the last checkpoint this process committed, else the
+    one it was restored from (its checksum verified on reading), else none."""
+    if saved is not None:
+        step, path = saved
+        return (
+            f"A rerun resumes from the checkpoint of step {step} ({path}), committed by this run."
+        )
+    if restored is not None:
+        return (
+            f"A rerun resumes from the checkpoint of step {restored.step} ({restored.path}) "
+            "that this run started from; it was read back intact (checksum verified)."
+        )
+    return "No checkpoint had been written yet: a rerun starts afresh."
 
 
 @dataclasses.dataclass
@@ -89,86 +78,6 @@ class TrainResult:
     state: state_lib.TrainState
     workdir: pathlib.Path
     best_val_mae: float | None
-
-
-# --------------------------------------------------------------------------------------------
-# The run directory
-
-
-def config_differences(saved: dict, requested: dict, prefix: str = "") -> list[str]:
-    """`["train.learning_rate: 0.001 -> 0.01", ...]` for every field that differs."""
-    out = []
-    for key in sorted(set(saved) | set(requested)):
-        name = f"{prefix}{key}"
-        old, new = saved.get(key), requested.get(key)
-        if isinstance(old, dict) and isinstance(new, dict):
-            out += config_differences(old, new, name + ".")
-        elif old != new:
-            out.append(f"{name}: {json.dumps(old)} -> {json.dumps(new)}")
-    return out
-
-
-def _archive(workdir: pathlib.Path) -> pathlib.Path:
-    for n in itertools.count(1):
-        target = workdir.with_name(f"{workdir.name}.old-{n}")
-        if not target.exists():
-            workdir.rename(target)
-            return target
-    raise AssertionError("unreachable")
-
-
-def prepare_workdir(workdir: pathlib.Path, config: Config, overwrite: bool) -> None:
-    """Checks that `workdir` is new, empty, or a run of the same config; writes config.json."""
-    requested = config_lib.to_dict(config)
-    config_file = workdir / "config.json"
-    if workdir.exists() and any(workdir.iterdir()):
-        if overwrite:
-            print(f"--overwrite: moved the previous run to {_archive(workdir)}", file=sys.stderr)
-        elif not config_file.is_file():
-            raise RunDirError(
-                f"{workdir} is not empty and holds no vtjax run (no config.json): choose another "
-                "--workdir, or pass --overwrite to move its contents aside"
-            )
-        else:
-            saved = json.loads(config_file.read_text())
-            differences = [
-                d for d in config_differences(saved, requested) if d.split(":")[0] not in RESUMABLE
-            ]
-            if differences:
-                raise RunDirError(
-                    f"{workdir} holds a run with a different config:\n  "
-                    + "\n  ".join(differences)
-                    + "\nResume it with the same config (only "
-                    + ", ".join(sorted(RESUMABLE))
-                    + " may change), use another --workdir, or pass --overwrite to move the old "
-                    f"run aside to {workdir.name}.old-N and start afresh"
-                )
-    workdir.mkdir(parents=True, exist_ok=True)
-    config_file.write_text(json.dumps(requested, indent=2) + "\n")
-
-
-class MetricsLog:
-    """Appends JSON rows to `DIR/metrics.jsonl`; on resume, rows logged after the restored
-    checkpoint (the steps about to be redone) move to `metrics.orphaned.jsonl`."""
-
-    def __init__(self, path: pathlib.Path, resume_step: int | None):
-        self.path = path
-        if resume_step is not None and path.exists():
-            rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-            keep = [r for r in rows if r.get("step", 0) <= resume_step]
-            orphaned = [r for r in rows if r.get("step", 0) > resume_step]
-            if orphaned:
-                with path.with_name("metrics.orphaned.jsonl").open("a") as file:
-                    file.writelines(json.dumps(r) + "\n" for r in orphaned)
-                path.write_text("".join(json.dumps(r) + "\n" for r in keep))
-        self.file = path.open("a")
-
-    def write(self, row: dict) -> None:
-        self.file.write(json.dumps(row) + "\n")
-        self.file.flush()
-
-    def close(self) -> None:
-        self.file.close()
 
 
 class StopFlag:
@@ -202,106 +111,50 @@ def _every(step: int, interval: int, last: int) -> bool:
     return step % interval == 0 or step == last
 
 
-# --------------------------------------------------------------------------------------------
-# The loop
-
-
-def run_meta(
-    config: Config,
-    root,
-    splits: dict,
-    stats: data.ActionStats,
-    step: int,
-    iterator_position: Any,
-    rng,
-    best_val_mae: float | None,
-    val: dict | None,
-) -> dict:
-    """The JSON metadata stored beside every checkpoint of a run (what resume and evaluation
-    read back)."""
-    return {
-        "step": step,
-        "config": config_lib.to_dict(config),
-        "data_root": str(pathlib.Path(root).resolve()),
-        "splits": {k: list(v) for k, v in splits.items()},
-        "action_stats": stats.to_dict(),
-        "iterator": iterator_position,
-        "rng": np.asarray(rng).tolist(),
-        "best_val_mae": best_val_mae,
-        "val": val,
-        "vtjax_version": _version(),
-    }
+def _every(step: int, interval: int, last: int) -> bool:
+    return step % interval == 0 or step == last
 
 
 def train(config: Config, workdir: str | pathlib.Path, *, overwrite: bool = False) -> TrainResult:
     """Trains `config` in `workdir` (resuming when it holds a checkpoint); see the module doc."""
-    workdir = pathlib.Path(workdir)
-    prepare_workdir(workdir, config, overwrite)
-    root = evaluation.dataset_root(config)
-    dataset = evaluation.load_data(config, root)
-    checkpoints = checkpoint.Checkpoints(workdir, config.train.max_to_keep)
-    try:
-        return _run(config, workdir, root, dataset, checkpoints)
-    finally:
-        checkpoints.close()
+    with run_lib.open_run(config, workdir, overwrite=overwrite) as run:
+        return _loop(run)
 
 
-def _run(config, workdir, root, dataset, checkpoints) -> TrainResult:
+def _loop(run: run_lib.Run) -> TrainResult:
+    config, checkpoints, log, iterator = run.config, run.checkpoints, run.log, run.train
     t = config.train
-    resumed = checkpoints.step("latest")
-    if resumed is None:
-        splits = split(config, dataset)
-        stats = data.action_stats(dataset, splits["train"])
-        state = state_lib.init_state(config)
-        iterator_state, best = None, None
+    restored = run.restored
+    if restored is None:
+        state, best = state_lib.init_state(config), None
     else:
-        state, meta = checkpoints.restore("latest", state_lib.abstract_state(config))
-        splits, iterator_state = meta["splits"], meta["iterator"]
-        stats = data.ActionStats.from_dict(meta["action_stats"])
-        best = meta["best_val_mae"]
-        print(f"resuming {workdir} from step {resumed}", file=sys.stderr)
-    occlusion = evaluation.occlusion_setting(config)
-    iterator = evaluation.window_iterator(
-        dataset,
-        splits["train"],
-        stats,
-        seq_len=config.data.seq_len,
-        stride=config.data.stride,
-        batch_size=t.batch_size,
-        seed=t.seed,
-        shuffle=True,
-        drop_remainder=True,
-        occlusion=occlusion,
-        prefetch=config.data.prefetch,
-    )
-    if iterator_state is not None:
-        iterator.set_state(iterator_state)
-    validation = (
-        evaluation.split_iterator(config, dataset, splits["val"], stats, occlusion=occlusion)
-        if splits["val"]
-        else None
-    )
+        state, best = restored.state, restored.meta["best_val_mae"]
+        print(
+            f"resuming {run.workdir} from step {restored.step} ({restored.kind})", file=sys.stderr
+        )
 
-    def meta(step: int, position: Any, val: dict | None) -> dict:
-        return run_meta(config, root, splits, stats, step, position, state.rng, best, val)
+    def save(kinds: tuple[str, ...], step: int, position, val: dict | None) -> None:
+        nonlocal saved
+        meta = run_lib.run_meta(config, run.data, step, position, state.rng, best, val)
+        for kind in kinds:
+            checkpoints.save(kind, step, state, meta)
+        saved = (step, checkpoints.path("latest", step))
 
     step_fn = train_step.make_train_step(config)
-    log = MetricsLog(workdir / "metrics.jsonl", resumed)
     step = int(state.step)
-    saved_step = resumed
+    saved = None
     progress = Progress(t.steps, "train")
     pending: list[tuple[int, dict]] = []
     last_log = (time.perf_counter(), step)
     started = time.perf_counter()
 
-    def drain() -> float | None:
-        """Fetches the pending step outputs, checks them, logs; returns the last loss."""
+    def drain() -> None:
+        """Fetches the pending step outputs, checks them, logs."""
         nonlocal last_log
-        loss = None
         for done, out in jax.device_get(pending):
             loss = float(out["loss"])
             if not out["finite"]:
-                raise NonFiniteLoss(done, loss, saved_step)
+                raise NonFiniteLoss(done, loss, restore_point(saved, restored))
             if _every(done, t.log_every, t.steps):
                 now = time.perf_counter()
                 rate = (done - last_log[1]) / max(now - last_log[0], 1e-9)
@@ -318,7 +171,6 @@ def _run(config, workdir, root, dataset, checkpoints) -> TrainResult:
                 )
             progress.update(done, loss=loss)
         pending.clear()
-        return loss
 
     with StopFlag() as stop:
         try:
@@ -331,72 +183,50 @@ def _run(config, workdir, root, dataset, checkpoints) -> TrainResult:
                 position = iterator.get_state()
                 # Outputs are read one step late so the host never waits for the step it just
                 # dispatched: the device always has the next step queued.
-                if len(pending) >= 1:
+                if pending:
                     drain()
                 pending.append((step, out))
                 validate = _every(step, t.eval_every, t.steps)
-                save = validate or _every(step, t.checkpoint_every, t.steps)
-                if not save:
+                if not (validate or _every(step, t.checkpoint_every, t.steps)):
                     continue
                 drain()
-                val = None
-                if validate and validation is not None:
-                    val = _validate(state.params, config, validation)
+                val, kinds = None, ("latest",)
+                if validate and run.validation is not None:
+                    val = _validate(state.params, config, run.validation)
                     if not math.isfinite(val["mae"]):
-                        raise NonFiniteLoss(step, val["mae"], saved_step)
+                        raise NonFiniteLoss(step, val["mae"], restore_point(saved, restored))
                     improved = best is None or val["mae"] < best
                     if improved:
-                        best = val["mae"]
+                        best, kinds = val["mae"], ("best", "latest")
                     log.write({"split": "val", "step": step, **val, "best": improved})
-                    if improved:
-                        checkpoints.save("best", step, state, meta(step, position, val))
-                checkpoints.save("latest", step, state, meta(step, position, val))
-                saved_step = step
+                save(kinds, step, position, val)
             drain()
             status = "interrupted" if stop.requested and step < t.steps else "done"
-            if saved_step != step:
-                checkpoints.save("latest", step, state, meta(step, position, None))
-                saved_step = step
-            checkpoints.wait()
+            last = saved[0] if saved else restored.step if restored else None
+            if last != step:
+                save(("latest",), step, position, None)
         finally:
             progress.close()
-            log.close()
     if status == "interrupted":
         print(
             f"interrupted at step {step}; checkpoint saved. Run the same command again to resume.",
             file=sys.stderr,
         )
-    return TrainResult(status, step, state, workdir, best)
-
-
-def split(config: Config, dataset) -> dict[str, list[str]]:
-    """Train/val/test trial names. A recorded dataset's splits.json wins; the built-in synthetic
-    data (which ships one for the paper's 40/15/5) is split by `data.split_ratio` and
-    `data.split_seed`, so the 18/8/4 subset experiments get their split."""
-    d = config.data
-    if d.root:
-        return data.split_trials(dataset, d.split_ratio, d.split_seed)
-    return data.split_names(dataset.names, d.split_ratio, d.split_seed)
+    return TrainResult(status, step, state, run.workdir, best)
 
 
 def _validate(params, config: Config, iterator) -> dict:
     """Model and copy-last-frame scores on the first `train.eval_batches` validation batches
     (always the same windows: the iterator is rewound first)."""
     iterator.set_state({"epoch": 0, "position": 0})
-    results, windows, _ = evaluation.score_split(
+    results, windows, _ = scores.score_split(
         params,
         config,
         itertools.islice(iter(iterator), config.train.eval_batches),
         context_frames=config.eval.context_frames,
         methods=("model", "copy_last_frame"),
     )
-    row = {name: results["model"][f"{name}_mean"] for name in evaluation.SCORES}
+    row = {name: results["model"][f"{name}_mean"] for name in scores.SCORES}
     row["copy_last_frame_mae"] = results["copy_last_frame"]["mae_mean"]
     row["windows"] = windows
     return row
-
-
-def _version() -> str:
-    from vtjax import __version__
-
-    return __version__

@@ -1,0 +1,252 @@
+"""Scores and baselines: MAE, SSIM and PSNR of every predicted step, for the model and the
+baselines it is compared with, averaged over the windows of a split.
+
+Two baselines are scored on the same windows as the model:
+
+- `copy_last_frame`: x_hat_k = the last ground-truth input frame as the model sees it,
+  x_{min(k-1, c-1)} for c context frames (x_0 for the default c = 1; occluded when the inputs
+  are);
+- `shuffled_action`: the same model and parameters, with each window's action sequence randomly
+  permuted in time (seed `eval.seed`), so the actions no longer describe the motion.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Iterable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vtjax import compiler, metrics, model, rollout, train_step
+from vtjax import state as state_lib
+from vtjax.config import Config
+from vtjax.progress import Progress
+
+METHODS = ("model", "copy_last_frame", "shuffled_action")
+SCORES = ("mae", "ssim", "psnr")
+REGION_COLUMNS = ("mae_inside", "mae_outside", "ssim_inside", "ssim_outside")
+MODEL_KEYS = ("vision", "tactile", "action", "vision_input", "occlusion_mask")
+
+DEFINITIONS = {
+    **metrics.DEFINITIONS,
+    "step": "step k scores predicted frame k of a window (k = 1..T-1); frame 0 and frames "
+    "< context_frames are ground-truth inputs",
+    "per_step": "mean over all windows of the split of the per-frame score at that step",
+    "mean": "mean of the per-step values (every step weighs the same)",
+    "copy_last_frame": "x_hat_k = the last ground-truth input frame x_{min(k-1, c-1)} for c "
+    "context frames (x_0 when c = 1), as the model sees it (occluded when the inputs are)",
+    "shuffled_action": "the same model with each window's action sequence randomly permuted in "
+    "time (seed eval.seed); equals the model when model.use_action is false",
+    "inside/outside": "with occlusion: MAE and PSNR over the pixels inside (outside) the "
+    "occluded box of each predicted frame, SSIM averaged over the SSIM-map positions whose "
+    "window centre is inside (outside); frames with an empty region are left out",
+}
+
+
+# --------------------------------------------------------------------------------------------
+# Baselines and per-batch scores (pure functions, jitted below)
+
+
+def copy_last_frame(target: jax.Array, context_frames: int) -> jax.Array:
+    """The copy-last-frame prediction: `[B, T, H, W, C]` → `[B, T-1, H, W, C]`."""
+    last_input = np.minimum(np.arange(target.shape[1] - 1), context_frames - 1)
+    return target[:, last_input]
+
+
+def shuffle_actions(action: jax.Array, key: jax.Array) -> jax.Array:
+    """Each sample's actions `[B, T, A]` permuted along time by its own random permutation."""
+    b, t = action.shape[:2]
+    order = jax.vmap(lambda k: jax.random.permutation(k, t))(jax.random.split(key, b))
+    return jnp.take_along_axis(action, order[:, :, None], axis=1)
+
+
+def frame_scores(prediction: jax.Array, target: jax.Array) -> dict[str, jax.Array]:
+    """MAE, SSIM and PSNR of every frame: `[B, S, H, W, C]` pairs → `{name: [B, S]}`."""
+    return {
+        "mae": metrics.mae(prediction, target),
+        "ssim": metrics.ssim(prediction, target),
+        "psnr": metrics.psnr(prediction, target),
+    }
+
+
+def region_scores(prediction, target, mask) -> dict[str, jax.Array]:
+    """Scores inside and outside a region, `mask` `[B, S, H, W, 1]` (1 inside).
+
+    Returns `{"mae_inside": [B, S], ..., "mae_inside_n": [B, S]}`; the `_n` entries are 1 where
+    the region is non-empty for that frame, so empty regions can be left out of the means.
+    """
+    pad = metrics.SSIM_WINDOW // 2
+    error = jnp.abs(prediction - target)
+    ssim_map = metrics.ssim_map(prediction, target)
+    channels = prediction.shape[-1]
+    out = {}
+    for name, region in (("inside", mask), ("outside", 1.0 - mask)):
+        pixels = jnp.sum(region, axis=(-3, -2, -1)) * channels
+        safe = jnp.maximum(pixels, 1.0)
+        sq = jnp.sum(jnp.square(error) * region, axis=(-3, -2, -1)) / safe
+        centre = region[..., pad:-pad, pad:-pad, :]
+        positions = jnp.sum(centre, axis=(-3, -2, -1)) * channels
+        out[f"mae_{name}"] = jnp.sum(error * region, axis=(-3, -2, -1)) / safe
+        out[f"psnr_{name}"] = 10.0 * jnp.log10(1.0 / jnp.maximum(sq, metrics.MSE_FLOOR))
+        out[f"ssim_{name}"] = jnp.sum(ssim_map * centre, axis=(-3, -2, -1)) / jnp.maximum(
+            positions, 1.0
+        )
+        out[f"mae_{name}_n"] = out[f"psnr_{name}_n"] = (pixels > 0).astype(jnp.float32)
+        out[f"ssim_{name}_n"] = (positions > 0).astype(jnp.float32)
+    return out
+
+
+def batch_scores(
+    params, batch: dict, key, *, config: Config, context_frames: int, methods: tuple[str, ...]
+):
+    """Scores of `methods` on one batch: `({method: {score: [B, T-1]}}, model predictions)`.
+
+    With an "occlusion_mask" in the batch (and vision as the target), also inside/outside scores.
+    """
+    truth = batch[config.model.target][:, 1:]
+    seen, _ = rollout.model_inputs(config, batch)  # the target frames as the model sees them
+    predictions = model.rollout(params, config, batch, context_frames=context_frames)
+    candidates = {"model": lambda: predictions}
+    candidates["copy_last_frame"] = lambda: copy_last_frame(seen, context_frames)
+    candidates["shuffled_action"] = lambda: model.rollout(
+        params,
+        config,
+        {**batch, "action": shuffle_actions(batch["action"], key)},
+        context_frames=context_frames,
+    )
+    regions = "occlusion_mask" in batch and config.model.target == "vision"
+    scores = {}
+    for method in methods:
+        prediction = candidates[method]()
+        scores[method] = frame_scores(prediction, truth)
+        if regions:
+            scores[method].update(region_scores(prediction, truth, batch["occlusion_mask"][:, 1:]))
+    return scores, predictions
+
+
+@functools.cache
+def _jitted_batch_scores(config: Config, context_frames: int, methods: tuple[str, ...]):
+    return compiler.jit(
+        functools.partial(
+            batch_scores, config=config, context_frames=context_frames, methods=methods
+        )
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Looping over a split
+
+
+def model_batch(batch: dict) -> dict:
+    """The arrays of a data batch that the jitted functions read (drops trial names etc.)."""
+    return {key: batch[key] for key in MODEL_KEYS if key in batch}
+
+
+def pad_batch(batch: dict, size: int) -> tuple[dict, np.ndarray]:
+    """Pads a short final batch to `size` windows by repeating its last one, so every batch
+    has one shape and compiles once. Returns (batch, weights `[size]` with 0 for the padding)."""
+    n = len(batch["action"])
+    weights = np.zeros(size, np.float32)
+    weights[:n] = 1.0
+    if n == size:
+        return batch, weights
+    index = np.minimum(np.arange(size), n - 1)
+    return {key: np.asarray(value)[index] for key, value in batch.items()}, weights
+
+
+class Accumulator:
+    """Weighted per-step sums of scores over windows."""
+
+    def __init__(self):
+        self.sums: dict[tuple[str, str], np.ndarray] = {}
+        self.counts: dict[tuple[str, str], np.ndarray] = {}
+
+    def add(self, scores: dict[str, dict[str, np.ndarray]], weights: np.ndarray) -> None:
+        for method, values in scores.items():
+            for name, value in values.items():
+                if name.endswith("_n"):
+                    continue
+                w = np.broadcast_to(weights[:, None] * values.get(name + "_n", 1.0), value.shape)
+                key = (method, name)
+                self.sums[key] = self.sums.get(key, 0.0) + np.sum(value * w, axis=0)
+                self.counts[key] = self.counts.get(key, 0.0) + np.sum(w, axis=0)
+
+    def per_step(self) -> dict[str, dict[str, list[float | None]]]:
+        """`{method: {score: [value per step]}}`; None where no frame had that region."""
+        out: dict[str, dict[str, list]] = {}
+        for (method, name), total in self.sums.items():
+            count = self.counts[(method, name)]
+            values = [float(s / c) if c > 0 else None for s, c in zip(total, count, strict=True)]
+            out.setdefault(method, {})[name] = values
+        return out
+
+
+def _mean(values: list[float | None]) -> float | None:
+    present = [v for v in values if v is not None]
+    return float(np.mean(present)) if present else None
+
+
+def summarise(per_step: dict[str, dict[str, list]]) -> dict[str, dict[str, Any]]:
+    """Adds `<score>_mean` next to every per-step list."""
+    out = {}
+    for method, values in per_step.items():
+        out[method] = dict(values)
+        for name, steps in values.items():
+            out[method][f"{name}_mean"] = _mean(steps)
+    return out
+
+
+def score_split(
+    params,
+    config: Config,
+    batches: Iterable[dict],
+    *,
+    context_frames: int,
+    methods: tuple[str, ...] = METHODS,
+    shown: Iterable[int] = (),
+    trial_names: list[str] | None = None,
+    total: int | None = None,
+    label: str = "eval",
+) -> tuple[dict, int, list[dict]]:
+    """Rolls out every batch and averages the scores per step.
+
+    Returns (`{method: {score: [per step], score_mean: float}}`, number of windows, shown
+    samples). `shown` are window indices in iteration order; each shown sample is a dict with
+    "trial" (a name from `trial_names`), "start", "truth" `[T, H, W, C]` and "prediction"
+    `[T-1, H, W, C]` (numpy).
+    """
+    fn = _jitted_batch_scores(state_lib.compile_key(config), context_frames, methods)
+    key = jax.random.PRNGKey(config.eval.seed)
+    accumulator = Accumulator()
+    shown = set(shown)
+    samples: list[dict] = []
+    windows = 0
+    progress = Progress(total, label, unit="batches") if total else None
+    batch_size = None
+    for index, raw in enumerate(batches):
+        batch_size = batch_size or len(raw["action"])
+        padded, weights = pad_batch(raw, batch_size)
+        batch = train_step.place_batch(model_batch(padded))
+        scores, predictions = fn(params, batch, jax.random.fold_in(key, index))
+        accumulator.add(jax.device_get(scores), weights)
+        n = len(raw["action"])
+        for i in range(n):
+            if windows + i in shown:
+                trial = int(raw["trial"][i])
+                samples.append(
+                    {
+                        "trial": trial_names[trial] if trial_names else str(trial),
+                        "start": int(raw["start"][i]),
+                        "truth": np.asarray(raw[config.model.target][i]),
+                        "prediction": np.asarray(predictions[i]),
+                    }
+                )
+        windows += n
+        if progress:
+            progress.update(index + 1, force=index + 1 == total, windows=windows)
+    if progress:
+        progress.close()
+    return summarise(accumulator.per_step()), windows, samples
