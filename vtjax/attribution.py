@@ -43,8 +43,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vtjax import compiler, data, evaluation, metrics, model, rollout, stats
+from vtjax import compiler, data, evaluation, metrics, model, rollout, scores, stats
 from vtjax import config as config_lib
+from vtjax import run as run_lib
 from vtjax import state as state_lib
 from vtjax.config import Config
 
@@ -58,7 +59,7 @@ VARIANTS = (
 )
 LOWER_IS_BETTER = {"mae": True, "ssim": False, "psnr": False, "mae_moving": True}
 DEFINITIONS = {
-    **evaluation.DEFINITIONS,
+    **scores.DEFINITIONS,
     "condition_zeroed": "the condition frames set to 0 at every step",
     "condition_shuffled": "each window's condition frames permuted in time (seed eval.seed)",
     "condition_other_trial": "the condition frames of the same frame range of the next trial "
@@ -110,9 +111,9 @@ def variant_predictions(
 
     make = {
         "model": lambda: roll(batch),
-        "copy_last_frame": lambda: evaluation.copy_last_frame(seen, context),
+        "copy_last_frame": lambda: scores.copy_last_frame(seen, context),
         "shuffled_action": lambda: roll(
-            {**batch, "action": evaluation.shuffle_actions(batch["action"], action_key)}
+            {**batch, "action": scores.shuffle_actions(batch["action"], action_key)}
         ),
         "condition_zeroed": lambda: roll(with_condition(config, batch, jnp.zeros_like(condition))),
         "condition_shuffled": lambda: roll(
@@ -134,14 +135,12 @@ def batch_attribution(params, batch: dict, other, key, *, config: Config, contex
     for variant, prediction in variant_predictions(
         params, config, batch, other, key, context=context, variants=variants
     ).items():
-        scores = evaluation.frame_scores(prediction, truth)
-        scores["mae_moving"] = metrics.masked_mae(prediction, truth, moving)
-        scores["mae_moving_n"] = has_moving.astype(jnp.float32)
+        frame = scores.frame_scores(prediction, truth)
+        frame["mae_moving"] = metrics.masked_mae(prediction, truth, moving)
+        frame["mae_moving_n"] = has_moving.astype(jnp.float32)
         if regions:
-            scores.update(
-                evaluation.region_scores(prediction, truth, batch["occlusion_mask"][:, 1:])
-            )
-        out[variant] = scores
+            frame.update(scores.region_scores(prediction, truth, batch["occlusion_mask"][:, 1:]))
+        out[variant] = frame
     return out
 
 
@@ -160,9 +159,10 @@ class TrialAccumulator:
         self.sums: dict[tuple[str, str], np.ndarray] = {}
         self.counts: dict[tuple[str, str], np.ndarray] = {}
 
-    def add(self, scores: dict, trial: np.ndarray, weights: np.ndarray) -> None:
-        """`scores` `{variant: {score: [B, S]}}`, `trial` `[B]` indices, `weights` `[B]`."""
-        for variant, values in scores.items():
+    def add(self, batch_scores: dict, trial: np.ndarray, weights: np.ndarray) -> None:
+        """`batch_scores` `{variant: {score: [B, S]}}`, `trial` `[B]` indices, `weights`
+        `[B]`."""
+        for variant, values in batch_scores.items():
             for name, value in values.items():
                 if name.endswith("_n"):
                     continue
@@ -217,10 +217,10 @@ def _values(per_trial: list) -> np.ndarray:
 def differences(variants: dict) -> dict:
     """Per variant and score: variant minus model over the trials where both exist."""
     out: dict = {}
-    for variant, scores in variants.items():
+    for variant, by_score in variants.items():
         if variant == "model":
             continue
-        for name, value in scores.items():
+        for name, value in by_score.items():
             ablated = _values(value["per_trial"])
             intact = _values(variants["model"][name]["per_trial"])
             both = ~np.isnan(ablated) & ~np.isnan(intact)
@@ -246,12 +246,9 @@ def attribute(
     `vtjax.evaluation.evaluate` picks it) and returns its contents (module docstring).
     """
     workdir = pathlib.Path(workdir)
-    params, trained, meta, kind = evaluation.restore_run(workdir)
+    params, trained, meta, kind = run_lib.restore_best(workdir)
     split = split or trained.eval.split
     occlude = trained.data.occlude if occlude is None else occlude
-    destination = (
-        pathlib.Path(out) if out else evaluation.output_dir(workdir, trained, split, occlude)
-    )
     config = config_lib.replace(trained, data={"occlude": occlude})
     chosen = applicable(config) if variants is None else tuple(variants)
     unknown = [v for v in chosen if v not in applicable(config)]
@@ -260,11 +257,17 @@ def attribute(
     names = meta["splits"][split]
     if not names:
         raise data.DataError(f"the {split} split of this run is empty")
-    dataset = evaluation.load_data(config, meta["data_root"])
-    action_stats = data.ActionStats.from_dict(meta["action_stats"])
-    iterator = evaluation.split_iterator(
-        config, dataset, names, action_stats, occlusion=evaluation.occlusion_setting(config)
+    run_data = run_lib.setup_data(
+        config,
+        meta["data_root"],
+        meta["splits"],
+        data.ActionStats.from_dict(meta["action_stats"]),
+        moved_hint="The run's dataset moved: evaluate it where it was trained.",
     )
+    destination = run_lib.writable(
+        out or evaluation.output_dir(workdir, trained, split, occlude), "--out"
+    )
+    iterator = run_lib.split_iterator(config, run_data, split)
     fn = _jitted(state_lib.compile_key(config), config.eval.context_frames, chosen)
     key = jax.random.PRNGKey(config.eval.seed)
     steps = config.data.seq_len - 1
@@ -279,15 +282,15 @@ def attribute(
             if condition != "none"
             else np.zeros((n, 1), np.float32)
         )
-        padded, weights = evaluation.pad_batch({**raw, "other": other}, batch_size)
-        scores = fn(
+        padded, weights = scores.pad_batch({**raw, "other": other}, batch_size)
+        batch_scores = fn(
             params,
-            evaluation.model_batch(padded),
+            scores.model_batch(padded),
             padded["other"],
             jax.random.fold_in(key, index),
         )
         trial = np.asarray(padded["trial"])
-        accumulator.add(jax.device_get(scores), trial, weights)
+        accumulator.add(jax.device_get(batch_scores), trial, weights)
         np.add.at(windows, np.asarray(raw["trial"]), 1)
     results = accumulator.result()
     report = {
@@ -306,21 +309,17 @@ def attribute(
         "differences": differences(results),
         "definitions": DEFINITIONS,
     }
-    destination.mkdir(parents=True, exist_ok=True)
-    path = destination / "attribution.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(report, indent=1))
-    tmp.replace(path)
+    run_lib.write_atomically(destination / "attribution.json", json.dumps(report, indent=1))
     return report
 
 
 def format_table(report: dict, score: str = "mae_moving") -> str:
     """Markdown lines: each variant's mean `score` and its difference to the model."""
     lines = [f"| variant | {score} | minus model (95 % CI) |", "| --- | --- | --- |"]
-    for variant, scores in report["variants"].items():
-        if score not in scores or scores[score]["mean"] is None:
+    for variant, by_score in report["variants"].items():
+        if score not in by_score or by_score[score]["mean"] is None:
             continue
         gap = report["differences"].get(variant, {}).get(score)
         cell = "" if gap is None else f"{gap['mean']:+.5f} [{gap['low']:+.5f}, {gap['high']:+.5f}]"
-        lines.append(f"| {variant} | {scores[score]['mean']:.5f} | {cell} |")
+        lines.append(f"| {variant} | {by_score[score]['mean']:.5f} | {cell} |")
     return "\n".join(lines)
