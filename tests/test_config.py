@@ -10,7 +10,8 @@ from vtjax import config as config_lib
 from vtjax.config import ConfigError
 
 CONFIGS = pathlib.Path(__file__).resolve().parent.parent / "configs"
-FILES = sorted(p for p in CONFIGS.rglob("*.json"))
+# Suites (configs/suites/) are suite files, checked by tests/test_suite.py.
+FILES = sorted(p for p in CONFIGS.rglob("*.json") if "suites" not in p.relative_to(CONFIGS).parts)
 
 
 def load(path: pathlib.Path, *overrides: str) -> config_lib.Config:

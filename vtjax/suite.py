@@ -37,7 +37,7 @@ import time
 
 import numpy as np
 
-from vtjax import attribution, evaluation, stats, training
+from vtjax import attribution, data, evaluation, stats, training
 from vtjax import config as config_lib
 from vtjax.config import Config
 
@@ -710,7 +710,7 @@ def main(argv: list[str] | None = None) -> int:
             only=_list(args.only),
             overrides=args.set,
         )
-    except (SuiteError, config_lib.ConfigError, training.RunDirError) as err:
+    except (SuiteError, config_lib.ConfigError, training.RunDirError, data.DataError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
