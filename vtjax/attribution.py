@@ -35,9 +35,11 @@ trials (`vtjax.stats.improvement`, one seed).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import pathlib
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -48,6 +50,7 @@ from vtjax import config as config_lib
 from vtjax import run as run_lib
 from vtjax import state as state_lib
 from vtjax.config import Config
+from vtjax.progress import Progress
 
 VARIANTS = (
     "model",
@@ -232,42 +235,75 @@ def differences(variants: dict) -> dict:
     return out
 
 
+@dataclasses.dataclass(frozen=True)
+class OpenedSplit:
+    """A run's best checkpoint with one split of its data, as an evaluation reads them."""
+
+    params: Any
+    config: Config  # the trained config with the evaluation's occlusion
+    meta: dict
+    kind: str  # "best", or "latest" when no best checkpoint is intact
+    split: str
+    names: list[str]
+    run_data: run_lib.RunData
+    destination: pathlib.Path  # the evaluation folder, checked writable
+
+
+def open_split(
+    workdir: str | pathlib.Path,
+    *,
+    split: str | None = None,
+    occlude: bool | None = None,
+    out: str | pathlib.Path | None = None,
+    data_root: str | pathlib.Path | None = None,
+) -> OpenedSplit:
+    """Restores the best checkpoint and sets up the data as `vtjax.evaluation.evaluate` does:
+    the run's own split and occlusion by default, the output folder it picks, and `data_root`
+    for a dataset that moved since training."""
+    workdir = pathlib.Path(workdir)
+    params, trained, meta, kind = run_lib.restore_best(workdir)
+    split = split or trained.eval.split
+    occlude = trained.data.occlude if occlude is None else occlude
+    config = config_lib.replace(trained, data={"occlude": occlude})
+    names = meta["splits"][split]
+    if not names:
+        raise data.DataError(f"the {split} split of this run is empty: evaluate another --split")
+    run_data = run_lib.setup_data(
+        config,
+        data_root or meta["data_root"],
+        meta["splits"],
+        data.ActionStats.from_dict(meta["action_stats"]),
+        moved_hint="If the dataset moved, pass its new folder: "
+        f"python evaluate.py --workdir {workdir} --data PATH",
+    )
+    destination = run_lib.writable(
+        out or evaluation.output_dir(workdir, trained, split, occlude), "--out"
+    )
+    return OpenedSplit(params, config, meta, kind, split, list(names), run_data, destination)
+
+
 def attribute(
     workdir: str | pathlib.Path,
     *,
     split: str | None = None,
     occlude: bool | None = None,
     out: str | pathlib.Path | None = None,
+    data_root: str | pathlib.Path | None = None,
     variants: tuple[str, ...] | None = None,
 ) -> dict:
     """Scores every applicable variant of a run's best checkpoint on a split, per trial.
 
     Writes `attribution.json` under `out` (default: the run's evaluation folder, as
     `vtjax.evaluation.evaluate` picks it) and returns its contents (module docstring).
+    `data_root` is where the run's dataset is now, when it moved since training.
     """
-    workdir = pathlib.Path(workdir)
-    params, trained, meta, kind = run_lib.restore_best(workdir)
-    split = split or trained.eval.split
-    occlude = trained.data.occlude if occlude is None else occlude
-    config = config_lib.replace(trained, data={"occlude": occlude})
+    opened = open_split(workdir, split=split, occlude=occlude, out=out, data_root=data_root)
+    params, config, meta, names = opened.params, opened.config, opened.meta, opened.names
     chosen = applicable(config) if variants is None else tuple(variants)
     unknown = [v for v in chosen if v not in applicable(config)]
     if unknown:
         raise ValueError(f"variants {unknown} do not apply to this model: {applicable(config)}")
-    names = meta["splits"][split]
-    if not names:
-        raise data.DataError(f"the {split} split of this run is empty")
-    run_data = run_lib.setup_data(
-        config,
-        meta["data_root"],
-        meta["splits"],
-        data.ActionStats.from_dict(meta["action_stats"]),
-        moved_hint="The run's dataset moved: evaluate it where it was trained.",
-    )
-    destination = run_lib.writable(
-        out or evaluation.output_dir(workdir, trained, split, occlude), "--out"
-    )
-    iterator = run_lib.split_iterator(config, run_data, split)
+    iterator = run_lib.split_iterator(config, opened.run_data, opened.split)
     fn = _jitted(state_lib.compile_key(config), config.eval.context_frames, chosen)
     key = jax.random.PRNGKey(config.eval.seed)
     steps = config.data.seq_len - 1
@@ -275,6 +311,7 @@ def attribute(
     windows = np.zeros(len(names), np.int64)
     batch_size = config.eval.batch_size
     condition = config.model.condition
+    progress = Progress(len(iterator), f"attribution {opened.split}", unit="batches")
     for index, raw in enumerate(iter(iterator)):
         n = len(raw["action"])
         other = (
@@ -292,10 +329,12 @@ def attribute(
         trial = np.asarray(padded["trial"])
         accumulator.add(jax.device_get(batch_scores), trial, weights)
         np.add.at(windows, np.asarray(raw["trial"]), 1)
+        progress.update(index + 1, force=index + 1 == len(iterator))
+    progress.close()
     results = accumulator.result()
     report = {
-        "split": split,
-        "trials": list(names),
+        "split": opened.split,
+        "trials": names,
         "windows": windows.tolist(),
         "steps": steps,
         "context_frames": config.eval.context_frames,
@@ -303,23 +342,41 @@ def attribute(
         "target": config.model.target,
         "condition": condition,
         "use_action": config.model.use_action,
-        "checkpoint": {"kind": kind, "step": meta["step"]},
+        "checkpoint": {"kind": opened.kind, "step": meta["step"]},
         "config": config.name,
         "variants": results,
         "differences": differences(results),
         "definitions": DEFINITIONS,
     }
-    run_lib.write_atomically(destination / "attribution.json", json.dumps(report, indent=1))
+    path = opened.destination / "attribution.json"
+    try:
+        run_lib.write_atomically(path, json.dumps(report, indent=1))
+    except OSError as err:
+        raise run_lib.write_error(path, err, "Free space or pass another --out.") from None
     return report
 
 
-def format_table(report: dict, score: str = "mae_moving") -> str:
-    """Markdown lines: each variant's mean `score` and its difference to the model."""
-    lines = [f"| variant | {score} | minus model (95 % CI) |", "| --- | --- | --- |"]
+SCORE_LABELS = {"mae": "MAE", "mae_moving": "moving MAE", "ssim": "SSIM", "psnr": "PSNR"}
+
+
+def format_table(report: dict, names: tuple[str, ...] = ("mae", "mae_moving")) -> str:
+    """Markdown lines: per variant, the mean of each score in `names` and its difference to
+    the intact model with the 95 % interval over trials."""
+    header = "".join(f" {SCORE_LABELS.get(n, n)} | minus model (95 % CI) |" for n in names)
+    lines = [
+        f"attribution, {report['split']} split: {len(report['trials'])} trials, means over "
+        "trials; minus model > 0 on MAE: the model uses what the variant removes",
+        "| variant |" + header,
+        "| --- |" + " --- | --- |" * len(names),
+    ]
     for variant, by_score in report["variants"].items():
-        if score not in by_score or by_score[score]["mean"] is None:
-            continue
-        gap = report["differences"].get(variant, {}).get(score)
-        cell = "" if gap is None else f"{gap['mean']:+.5f} [{gap['low']:+.5f}, {gap['high']:+.5f}]"
-        lines.append(f"| {variant} | {by_score[score]['mean']:.5f} | {cell} |")
+        cells = []
+        for name in names:
+            mean = by_score.get(name, {}).get("mean")
+            gap = report["differences"].get(variant, {}).get(name)
+            cells.append("n/a" if mean is None else f"{mean:.5f}")
+            cells.append(
+                "" if gap is None else f"{gap['mean']:+.5f} [{gap['low']:+.5f}, {gap['high']:+.5f}]"
+            )
+        lines.append(f"| {variant} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
