@@ -1,7 +1,12 @@
 """Evaluate a trained run, or predict a recorded trial without its future frames.
 
     python evaluate.py --workdir runs/quickstart [--split test] [--occlude] [--data PATH]
+                       [--no-attribution] [--explain]
     python evaluate.py predict --workdir runs/quickstart --trial TRIAL_DIR --out OUT
+
+Besides the scores (`vtjax.evaluation`), every evaluation writes attribution.json and prints
+what each input contributes (`vtjax.attribution`); `--explain` adds pictures of the CDNA masks
+and kernels of the shown samples (`vtjax.explain`).
 
 Exit status: 0 done, 2 missing checkpoint, bad config, bad data or an unwritable output folder,
 130 interrupted.
@@ -12,7 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from vtjax import checkpoint, data, evaluation, prediction
+from vtjax import attribution, checkpoint, data, evaluation, explain, prediction
 from vtjax import config as config_lib
 from vtjax import run as run_lib
 
@@ -34,6 +39,18 @@ def parse_evaluate(argv: list[str]) -> argparse.Namespace:
         "--data",
         metavar="PATH",
         help="the run's dataset (the folder with dataset.json), when it moved since training",
+    )
+    parser.add_argument(
+        "--no-attribution",
+        action="store_true",
+        help="skip the attribution (the model scored again with its condition and actions "
+        "ablated, per trial; writes attribution.json)",
+    )
+    parser.add_argument(
+        "--explain",
+        action="store_true",
+        help="also write explain/sample<i>_<trial>_<start>.png: ground truth, prediction, CDNA "
+        "masks and kernels over time for the eval.num_samples shown windows",
     )
     return parser.parse_args(argv)
 
@@ -60,13 +77,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"wrote {len(predictions)} predicted frames to {args.out}/")
         else:
             args = parse_evaluate(argv)
-            evaluation.evaluate(
-                args.workdir,
-                split=args.split,
-                occlude=args.occlude or None,
-                out=args.out,
-                data_root=args.data,
-            )
+            where = dict(split=args.split, occlude=args.occlude or None, out=args.out)
+            evaluation.evaluate(args.workdir, **where, data_root=args.data)
+            if not args.no_attribution:
+                report = attribution.attribute(args.workdir, **where, data_root=args.data)
+                print(attribution.format_table(report))
+            if args.explain:
+                pictures = explain.explain(args.workdir, **where, data_root=args.data)
+                print(f"wrote {len(pictures)} explanation pictures to {pictures[0].parent}/")
     except (
         FileNotFoundError,
         config_lib.ConfigError,

@@ -1,5 +1,6 @@
-"""Evaluation end to end (train -> checkpoint -> evaluate), baselines and region scores
-against independent computations, and prediction without future frames."""
+"""Evaluation end to end (train -> checkpoint -> evaluate, with its attribution), baselines,
+region and per-trial scores against independent computations, and prediction without future
+frames."""
 
 import csv
 import json
@@ -14,7 +15,7 @@ from _run_helpers import ROOT, load_cli, overrides
 from PIL import Image
 from skimage.metrics import structural_similarity
 
-from vtjax import checkpoint, data, model, prediction, scores
+from vtjax import attribution, checkpoint, data, model, prediction, scores
 from vtjax import config as config_lib
 from vtjax import run as run_lib
 
@@ -90,6 +91,11 @@ def test_the_printed_table_compares_model_and_copy_last_frame(trained, capsys):
     for method in ("model", "copy_last_frame", "shuffled_action"):
         assert method in printed
     assert "copy_last_frame on MAE" in printed
+    table = printed[printed.index("attribution, test split") :].splitlines()
+    assert "| MAE | minus model (95 % CI) | moving MAE | minus model (95 % CI) |" in table[1]
+    rows = {line.split(" | ")[0].strip("| "): line for line in table[3:] if line.startswith("|")}
+    assert set(rows) == set(attribution.VARIANTS)
+    assert rows["condition_zeroed"].count("[") == 2  # an interval on MAE and on moving MAE
 
 
 def split_windows(meta: dict, split: str = "test"):
@@ -120,30 +126,102 @@ def test_copy_last_frame_equals_an_independent_computation(evaluated, run_meta):
     np.testing.assert_allclose(copy["psnr"], np.mean(psnr, axis=0), rtol=1e-4)
 
 
-def test_model_scores_equal_a_direct_rollout_of_the_best_checkpoint(evaluated, trained, run_meta):
-    _, report = evaluated
+def direct_mae(trained, meta: dict, zero_condition: bool = False):
+    """MAE `[windows, steps]` of a direct rollout of the best checkpoint over every test window
+    (the tactile condition set to 0 if `zero_condition`), and each window's trial name."""
     params, config, _, kind = run_lib.restore_best(trained)
     assert kind == "best"
-    stats = data.ActionStats.from_dict(run_meta["action_stats"])
-    windows = list(split_windows(run_meta))
+    stats = data.ActionStats.from_dict(meta["action_stats"])
+    windows = list(split_windows(meta))
+    length = config.data.seq_len
     vision = np.stack([w for _, _, w in windows]).astype(np.float32)
-    tactile = np.stack(
-        [t.tactile[s : s + config.data.seq_len] / 255.0 for t, s, _ in windows]
-    ).astype(np.float32)
+    tactile = np.stack([t.tactile[s : s + length] / 255.0 for t, s, _ in windows])
+    if zero_condition:
+        tactile = np.zeros_like(tactile)
     actions = np.stack(
-        [
-            data.normalize_actions(t.actions[s : s + config.data.seq_len], stats)
-            for t, s, _ in windows
-        ]
+        [data.normalize_actions(t.actions[s : s + length], stats) for t, s, _ in windows]
     )
-    batch = {"vision": vision, "tactile": tactile, "action": actions}
+    batch = {"vision": vision, "tactile": tactile.astype(np.float32), "action": actions}
     prediction = np.asarray(model.jit_rollout(params, config, batch, context_frames=1))
-    expected = np.abs(prediction - vision[:, 1:]).mean(axis=(0, 2, 3, 4))
-    np.testing.assert_allclose(report["model"]["mae"], expected, rtol=1e-4)
+    mae = np.abs(prediction - vision[:, 1:]).mean(axis=(2, 3, 4))
+    return mae, [t.name for t, _, _ in windows]
+
+
+def per_trial(mae: np.ndarray, trials: list[str], names: list[str]) -> np.ndarray:
+    """`[trials, steps]`: the mean over each trial's windows, by a direct loop."""
+    return np.array([[mae[i] for i, t in enumerate(trials) if t == n] for n in names]).mean(1)
+
+
+def test_model_scores_equal_a_direct_rollout_of_the_best_checkpoint(evaluated, trained, run_meta):
+    _, report = evaluated
+    mae, _ = direct_mae(trained, run_meta)
+    np.testing.assert_allclose(report["model"]["mae"], mae.mean(axis=0), rtol=1e-4)
+
+
+def test_attribution_is_written_next_to_metrics_and_scores_each_trial_directly(
+    evaluated, trained, run_meta
+):
+    out, report = evaluated
+    scored = json.loads((out / "attribution.json").read_text())
+    names = run_meta["splits"]["test"]
+    assert scored["trials"] == names and scored["split"] == "test"
+    assert set(scored["variants"]) == set(attribution.VARIANTS)
+    mae, trials = direct_mae(trained, run_meta)
+    assert scored["windows"] == [trials.count(n) for n in names]
+    model_mae = scored["variants"]["model"]["mae"]
+    intact = per_trial(mae, trials, names)
+    np.testing.assert_allclose(model_mae["per_trial_step"], intact, rtol=1e-4)
+    np.testing.assert_allclose(model_mae["per_trial"], intact.mean(1), rtol=1e-4)
+    # metrics.json averages over windows: the per-trial values weighted by their window counts
+    weights = np.array(scored["windows"])[:, None]
+    by_window = (np.array(model_mae["per_trial_step"]) * weights).sum(0) / weights.sum()
+    np.testing.assert_allclose(by_window, report["model"]["mae"], rtol=1e-4)
+    zeroed_mae, _ = direct_mae(trained, run_meta, zero_condition=True)
+    zeroed = per_trial(zeroed_mae, trials, names).mean(1)
+    np.testing.assert_allclose(
+        scored["variants"]["condition_zeroed"]["mae"]["per_trial"], zeroed, rtol=1e-4
+    )
+    gap = scored["differences"]["condition_zeroed"]["mae"]
+    assert gap["mean"] == pytest.approx(np.mean(zeroed - intact.mean(1)), rel=1e-3, abs=1e-7)
+    assert gap["low"] <= gap["mean"] <= gap["high"]
+
+
+def test_attribution_reads_the_dataset_given_by_data(trained, run_meta, tmp_path):
+    """With --data, the attribution scores that folder's frames: here a copy whose test
+    trial's vision frames are inverted, checked by its copy-last-frame MAE."""
+    source = pathlib.Path(run_meta["data_root"])
+    copy = tmp_path / "moved"
+    shutil.copytree(source, copy)
+    (name,) = run_meta["splits"]["test"]
+    for path in (copy / name / "vision").iterdir():
+        Image.fromarray(255 - np.asarray(Image.open(path))).save(path)
+    out = tmp_path / "eval"
+    assert (
+        load_cli("evaluate").main(
+            ["--workdir", str(trained), "--data", str(copy), "--out", str(out)]
+        )
+        == 0
+    )
+    scored = json.loads((out / "attribution.json").read_text())
+    meta = {**run_meta, "data_root": str(copy)}
+    expected = [
+        [np.abs(window[k] - window[0]).mean() for k in range(1, STEPS + 1)]
+        for _, _, window in split_windows(meta)
+    ]
+    np.testing.assert_allclose(
+        scored["variants"]["copy_last_frame"]["mae"]["per_trial_step"],
+        [np.mean(expected, axis=0)],
+        rtol=1e-5,
+    )
+    assert json.loads((out / "metrics.json").read_text())["copy_last_frame"]["mae"] == (
+        pytest.approx(np.mean(expected, axis=0), rel=1e-5)
+    )
 
 
 def test_occluded_evaluation_adds_inside_and_outside_scores(trained, run_meta):
-    assert load_cli("evaluate").main(["--workdir", str(trained), "--occlude"]) == 0
+    args = ["--workdir", str(trained), "--occlude", "--no-attribution"]
+    assert load_cli("evaluate").main(args) == 0
+    assert not (trained / "eval-occluded" / "attribution.json").exists()  # --no-attribution
     report = json.loads((trained / "eval-occluded" / "metrics.json").read_text())
     assert report["occluded"] is True
     for method in ("model", "copy_last_frame", "shuffled_action"):
