@@ -1,29 +1,45 @@
-"""vtjax (JAX, jit) against its PyTorch reference (`vtjax.torch_ref`) on this machine.
+"""The vtjax training step (JAX, jit) against its PyTorch reference (`vtjax.torch_ref`), eager.
 
-    python benchmarks/vs_torch.py [--json FILE] [--quick] [--repeats 3] [--no-compile]
+    python benchmarks/vs_torch.py [--cases 64,256,quickstart] [--repeats 3] [--json FILE]
+        [--compile-seq-lens 8,30] [--no-bf16] [--profile auto|always|never]
 
-The same config (the paper model: vision target, tactile condition, action, ConvLSTM + CBAM
-fusion, width 1.0, 15-frame windows, 4 context frames), the same weights and the same batch, in
-one process, at 64x64 batch 8 and 256x256 batch 1. For each it times:
-- a training step: rollout, loss, backward and Adam (JAX: `vtjax.train_step.make_train_step`, the
-  step train.py runs; PyTorch: eager, then with `torch.compile` of the per-step call where it
-  works on this machine; `--no-compile` skips it, as its first call compiles for minutes);
-- the latency of one single-sample rollout (14 predictions from one ground-truth frame, no
-  gradient), as a controller would call it.
-Each time is the median of `--repeats` runs after one warm-up run (compilation excluded and
-printed apart). The ratios are JAX / PyTorch: below 1 means JAX is faster. The frameworks run
-one after the other, never interleaved, so their thread pools do not compete. `--quick` is a
-smoke run at 32x32, width 1/8, batch 2.
+Cases: "64" is the paper model (width 1.0, vision target, tactile condition, action, ConvLSTM +
+CBAM fusion) at 64x64 batch 8; "256" the same at 256x256 batch 1; "quickstart" the model of
+`configs/quickstart` (its image size, width and batch). 15-frame windows; 4 context frames for
+the paper cases, the config's for the quickstart.
+
+A train step is rollout, loss, gradient and Adam update on both sides (JAX:
+`vtjax.train_step.make_train_step`, the function train.py runs; PyTorch: `zero_grad`, loss,
+`backward`, `Adam.step`). Same weights (converted from the torch module), same batch, one process.
+PyTorch runs in its default contiguous (NCHW) layout and in channels_last, each with as many
+threads as there are cores and with one thread (on a machine that other processes also load,
+PyTorch's OpenMP threads spin at every operation's barrier and two threads can be many times
+slower than one); `torch_step_s` is the fastest of these variants and the row says which. The
+bf16 row sets JAX `model.compute_dtype=bfloat16` against PyTorch under `torch.autocast("cpu",
+torch.bfloat16)` (its fastest variant).
+
+Every variant is compiled/warmed once, then the variants run interleaved, one call each per
+round, for `--repeats` rounds; times are medians. A PyTorch variant more than 1.5x slower than
+the fastest of its precision in the first round is not run again (it cannot be the fastest).
+GFLOP/s use XLA's cost analysis of one predictor step's forward and backward times the 14 steps
+(the loss and Adam are negligible); the float32 matmul peak is measured in the same process
+before and after (the larger counts).
+The load average is printed: the ratios are what to compare on a shared machine. When JAX's
+float32 step is above 0.67x PyTorch's (`--profile auto`), one more step is traced with
+`jax.profiler` and the time per XLA operation kind is printed and saved.
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
+import collections
 import json
+import os
 import pathlib
+import re
 import statistics
 import sys
+import tempfile
 import time
 
 import jax
@@ -31,65 +47,85 @@ import jax.numpy as jnp
 import numpy as np
 import torch
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
 
+from vtjax import compiler, convert, predictor, torch_ref, train_step  # noqa: E402
 from vtjax import config as config_lib  # noqa: E402
-from vtjax import convert, model, torch_ref, train_step  # noqa: E402
 from vtjax import state as state_lib  # noqa: E402
 
-FULL_CASES = {64: 8, 256: 1}  # image size -> batch
-QUICK_CASES = {32: 2}
-CONTEXT = 4
+SEQ_LEN = 15
+GOAL = 0.67
+LAYOUTS = ("nchw", "channels_last")
 
 
-def case_config(size: int, batch: int, quick: bool) -> config_lib.Config:
+def case_config(name: str, seq_len: int = SEQ_LEN) -> config_lib.Config:
+    if name == "quickstart":
+        base = config_lib.load(ROOT / "configs" / "quickstart")
+        return config_lib.replace(base, data={"seq_len": seq_len})
+    size, batch = {"64": (64, 8), "256": (256, 1)}[name]
     return config_lib.replace(
         config_lib.Config(),
-        data={"image_size": size, "seq_len": 15},
-        model={"width": 0.125 if quick else 1.0},
-        train={"context_frames": CONTEXT, "batch_size": batch},
+        data={"image_size": size, "seq_len": seq_len},
+        model={"width": 1.0},
+        train={"context_frames": 4, "batch_size": batch},
     )
 
 
-def make_batch(size: int, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
-    """Random frames `[B, 15, size, size, 3]` in [0, 1] and actions `[B, 15, 6]`."""
+def make_batch(config, seed: int = 0) -> dict[str, np.ndarray]:
+    """Random frames `[B, T, H, W, 3]` in [0, 1] and actions `[B, T, 6]`."""
     rng = np.random.default_rng(seed)
-    frames = (batch, 15, size, size, 3)
+    b, t, s = config.train.batch_size, config.data.seq_len, config.data.image_size
     return {
-        "vision": rng.random(frames, np.float32),
-        "tactile": rng.random(frames, np.float32),
-        "action": rng.standard_normal((batch, 15, 6)).astype(np.float32),
+        "vision": rng.random((b, t, s, s, 3), np.float32),
+        "tactile": rng.random((b, t, s, s, 3), np.float32),
+        "action": rng.standard_normal((b, t, 6)).astype(np.float32),
     }
 
 
-def timed(fn, repeats: int) -> tuple[float, float]:
-    """(first call's seconds, median seconds of `repeats` more calls); fn blocks until done."""
-    start = time.perf_counter()
-    fn()
-    first = time.perf_counter() - start
-    times = []
+def matmul_peak_gflops(n: int = 2048, repeats: int = 10) -> float:
+    """Best float32 `n x n` matmul rate of jitted JAX, GFLOP/s."""
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    f = compiler.jit(lambda x: x @ x)
+    f(a).block_until_ready()
+    best = float("inf")
     for _ in range(repeats):
         start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return first, statistics.median(times)
+        f(a).block_until_ready()
+        best = min(best, time.perf_counter() - start)
+    return 2 * n**3 / best / 1e9
+
+
+def step_gflop(config, params, batch) -> float:
+    """GFLOP of one train step: XLA's count for one predictor step, forward and backward,
+    times the number of predicted frames."""
+    frames = jnp.asarray(batch["vision"][:, 0])
+    action = jnp.asarray(batch["action"][:, 0])
+    state = predictor.zero_state(config, frames.shape[0])
+
+    def one(params, state, frame):
+        prediction, _, _ = predictor.step(params, config, state, frame, frame, action)
+        return jnp.sum(prediction)
+
+    compiled = compiler.jit(jax.grad(one, argnums=(0, 1, 2))).lower(params, state, frames)
+    cost = compiled.compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    return float(cost.get("flops", 0.0)) * (config.data.seq_len - 1) / 1e9
 
 
 # --------------------------------------------------------------------------------------------
-# JAX
+# The steps: each builder returns a blocking `() -> None` (plus compile seconds for JAX).
 
 
-def jax_train_step(config, params, batch):
-    """A blocking `() -> None` running one vtjax training step, and its compile seconds."""
+def jax_step(config, params, batch):
     step = train_step.make_train_step(config)
-    _, rng = jax.random.split(jax.random.PRNGKey(0))
     state = state_lib.TrainState(
         step=jnp.zeros((), jnp.int32),
         params=jax.tree.map(jnp.copy, params),  # the step donates (deletes) its input state
         opt_state=state_lib.optimizer(config).init(params),
-        rng=rng,
+        rng=jax.random.PRNGKey(0),
     )
-    batch = jax.device_put(batch)
+    batch = jax.device_put(train_step.train_batch(config, batch))
     start = time.perf_counter()
     compiled = step.lower(state, batch).compile()
     compile_s = time.perf_counter() - start
@@ -102,152 +138,272 @@ def jax_train_step(config, params, batch):
     return run, compile_s
 
 
-def jax_rollout(config, params, sample):
-    """A blocking single-sample rollout (1 ground-truth frame), and its compile seconds."""
-    sample = jax.device_put(sample)
-    start = time.perf_counter()
-    compiled = model.jit_rollout.lower(params, config, sample, context_frames=1).compile()
-    compile_s = time.perf_counter() - start
-    return lambda: compiled(params, sample).block_until_ready(), compile_s
+def torch_batch(batch: dict, channels_last: bool) -> dict[str, torch.Tensor]:
+    if not channels_last:
+        return torch_ref.to_torch_batch(batch)
+    # NHWC memory seen as NCHW: every frame slice [B, 3, H, W] is channels_last.
+    return {
+        key: torch.as_tensor(value) if key == "action" else
+        torch.as_tensor(value).permute(0, 1, 4, 2, 3)
+        for key, value in batch.items()
+    }  # fmt: skip
 
 
-# --------------------------------------------------------------------------------------------
-# PyTorch
-
-
-def torch_train_step(config, net, batch):
-    """A `() -> None` running one eager (or compiled, if `net` is) PyTorch training step."""
+def torch_step(config, net, batch, channels_last: bool, bf16: bool, threads: int):
+    net = net.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.train.learning_rate)
-    batch = torch_ref.to_torch_batch(batch)
+    batch = torch_batch(batch, channels_last)
+    context = config.train.context_frames
 
     def run():
+        torch.set_num_threads(threads)
         optimizer.zero_grad(set_to_none=True)
-        torch_ref.loss(net, batch, config, context_frames=CONTEXT).backward()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            value = torch_ref.loss(net, batch, config, context_frames=context)
+        value.backward()
         optimizer.step()
 
     return run
 
 
-def torch_rollout(config, net, sample):
-    sample = torch_ref.to_torch_batch(sample)
-
-    def run():
-        with torch.inference_mode():
-            torch_ref.rollout(net, sample, config, context_frames=1)
-
-    return run
-
-
-def try_torch_compile(config, net, batch, sample, repeats):
-    """((first, median) train-step seconds, median rollout seconds) with `torch.compile`, or
-    None and a printed reason.
-
-    It compiles the per-step module call, not the rollout: the Python loop over 14 steps would
-    unroll into one graph that takes inductor many minutes to compile on 2 cores.
-    """
-    compiled = copy.deepcopy(net)
-    compiled.step = torch.compile(compiled.step, dynamic=False)
-    try:
-        step = timed(torch_train_step(config, compiled, batch), repeats)
-        _, latency = timed(torch_rollout(config, compiled, sample), repeats)
-    except Exception as err:  # an inductor or compiler failure must not lose the other numbers
-        print(f"  torch.compile skipped: {type(err).__name__}: {str(err).splitlines()[0]}")
-        return None
-    return step, latency
-
-
 # --------------------------------------------------------------------------------------------
 
 
-def run_case(size: int, batch_size: int, args) -> dict:
-    config = case_config(size, batch_size, args.quick)
-    batch = make_batch(size, batch_size)
-    sample = {key: value[:1] for key, value in batch.items()}
+def interleaved(fns: dict, repeats: int, families: dict[str, list[str]]) -> dict[str, list]:
+    """Seconds of each call of each fn, one call of each per round (after one warm-up).
+
+    After the first round, a fn of a family (names whose fastest is what counts) more than
+    `PRUNE` times slower than the family's fastest is dropped: it cannot be the fastest.
+    """
+    for fn in fns.values():
+        fn()
+    times = {name: [] for name in fns}
+    active = list(fns)
+    for round_ in range(repeats):
+        for name in active:
+            start = time.perf_counter()
+            fns[name]()
+            times[name].append(time.perf_counter() - start)
+        if round_ == 0:
+            for members in families.values():
+                best = min(times[m][0] for m in members)
+                active = [n for n in active if n not in members or times[n][0] <= PRUNE * best]
+    return times
+
+
+PRUNE = 1.5
+
+
+OP_KINDS = (  # (kind, pattern on the thunk name), first match wins
+    ("convolution", r"convolution|conv"),
+    ("dot / ynn", r"dot|ynn|gemm|matmul"),
+    ("reduce", r"reduce"),
+    ("transpose / copy", r"transpose|copy"),
+    ("dynamic-update-slice (scan stacking)", r"dynamic.update|dynamic_update"),
+    ("slice / concat / pad", r"slice|concat|pad"),
+    ("elementwise fusion", r"fusion"),
+)
+
+
+def profile_step(run) -> dict:
+    """Traces one call of `run` and sums XLA thunk durations per operation kind and per name.
+
+    Thunks run concurrently on XLA's thread pool, so the shares are of summed thunk time.
+    """
+    with tempfile.TemporaryDirectory() as folder:
+        jax.profiler.start_trace(folder)
+        run()
+        jax.profiler.stop_trace()
+        path = next(pathlib.Path(folder).rglob("*.xplane.pb"))
+        data = jax.profiler.ProfileData.from_file(str(path))
+    by_name = collections.Counter()
+    for plane in data.planes:
+        for line in plane.lines:
+            if not line.name.startswith("tf_XLA"):
+                continue
+            for event in line.events:
+                # Skip the executor's own spans: they enclose the thunks counted here.
+                if event.name.startswith(("end: ", "Threadpool", "ThunkExecutor")):
+                    continue
+                by_name[re.sub(r"\.\d+$", "", event.name)] += event.duration_ns / 1e9
+    by_kind = collections.Counter()
+    for name, seconds in by_name.items():
+        kind = next((k for k, p in OP_KINDS if re.search(p, name)), "other")
+        by_kind[kind] += seconds
+    total = sum(by_name.values()) or 1.0
+    return {
+        "total_thunk_s": total,
+        "by_kind": {k: round(s / total, 4) for k, s in by_kind.most_common()},
+        "top_ops": {k: round(s / total, 4) for k, s in by_name.most_common(15)},
+    }
+
+
+def run_case(name: str, args) -> dict:
+    config = case_config(name)
+    batch = make_batch(config)
     torch.manual_seed(0)
     net = torch_ref.Predictor(config)
     params = convert.params_from_torch(net.state_dict(), config)  # the same weights
-    print(f"{size}x{size}, batch {batch_size}, width {config.model.width}:")
+    m, b = config.model, config.train.batch_size
+    print(f"case {name}: {config.data.image_size}x{config.data.image_size}, batch {b}, "
+          f"width {m.width}, {config.data.seq_len} frames", flush=True)  # fmt: skip
+    peak_before = matmul_peak_gflops()
+    gflop = step_gflop(config, params, batch)
 
-    train, jax_compile_s = jax_train_step(config, params, batch)
-    _, jax_step = timed(train, args.repeats)
-    rollout, jax_rollout_compile_s = jax_rollout(config, params, sample)
-    _, jax_latency = timed(rollout, args.repeats)
-    del train, rollout  # frees the JAX buffers before PyTorch allocates its own
-    _, torch_step = timed(torch_train_step(config, net, batch), args.repeats)
-    _, torch_latency = timed(torch_rollout(config, net, sample), args.repeats)
+    jax_f32, compile_s = jax_step(config, params, batch)
+    fns = {"jax": jax_f32}
+    compile_bf16_s = None
+    if args.bf16:
+        mixed = config_lib.replace(config, model={"compute_dtype": "bfloat16"})
+        fns["jax_bf16"], compile_bf16_s = jax_step(mixed, params, batch)
+    families = {"torch": [], "torch_bf16": []}
+    for bf16 in (False, True) if args.bf16 else (False,):
+        family = "torch_bf16" if bf16 else "torch"
+        for layout in LAYOUTS:
+            for threads in sorted({os.cpu_count(), 1}, reverse=True):
+                variant = f"{family}/{layout}/{threads}"
+                families[family].append(variant)
+                fns[variant] = _with_weights(net, config, batch, layout, bf16, threads)
+    families = {k: v for k, v in families.items() if v}
+    load_before = os.getloadavg()[0]
+    times = interleaved(fns, args.repeats, families)
+    load_after = os.getloadavg()[0]
+    peak = max(peak_before, matmul_peak_gflops())
+    median = {name: statistics.median(ts) for name, ts in times.items()}
+
+    def fastest(family):
+        variant = min(families[family], key=median.get)
+        _, layout, threads = variant.split("/")
+        return median[variant], layout, int(threads)
+
+    torch_s, layout, threads = fastest("torch")
     row = {
-        "batch": batch_size,
-        "jax_step_s": jax_step,
-        "torch_step_s": torch_step,
-        "ratio": jax_step / torch_step,
-        "jax_rollout_latency_s": jax_latency,
-        "torch_rollout_latency_s": torch_latency,
-        "latency_ratio": jax_latency / torch_latency,
-        "jax_compile_s": jax_compile_s,
-        "jax_rollout_compile_s": jax_rollout_compile_s,
+        "image_size": config.data.image_size,
+        "batch": b,
+        "width": m.width,
+        "jax_step_s": median["jax"],
+        "torch_step_s": torch_s,
+        "ratio": median["jax"] / torch_s,
+        "goal": GOAL,
+        "torch_layout": layout,
+        "torch_threads": threads,
+        "torch_variants_s": {v.removeprefix("torch/"): median[v] for v in families["torch"]},
+        "jax_compile_s": compile_s,
+        "gflop_per_step": gflop,
+        "jax_gflops": gflop / median["jax"],
+        "torch_gflops": gflop / torch_s,
+        "matmul_peak_gflops": peak,
+        "load_average": [load_before, load_after],
+        "repeats": args.repeats,
+        "jax_times_s": times["jax"],
     }
-    if args.compile:
-        print("  torch.compile (the first call compiles for minutes) ...", flush=True)
-        compiled = try_torch_compile(config, net, batch, sample, args.repeats)
-        if compiled is not None:
-            step, latency = compiled
-            row.update(
-                torch_compile_first_step_s=step[0],
-                torch_compile_step_s=step[1],
-                compile_ratio=jax_step / step[1],
-                torch_compile_rollout_latency_s=latency,
-            )
-    print_row(row)
+    if args.bf16:
+        torch16_s, layout16, threads16 = fastest("torch_bf16")
+        row["bf16"] = {
+            "jax_step_s": median["jax_bf16"],
+            "torch_step_s": torch16_s,
+            "ratio": median["jax_bf16"] / torch16_s,
+            "torch_layout": layout16,
+            "torch_threads": threads16,
+            "torch_variants_s": {
+                v.removeprefix("torch_bf16/"): median[v] for v in families["torch_bf16"]
+            },
+            "jax_vs_jax_f32": median["jax_bf16"] / median["jax"],
+            "torch_vs_torch_f32": torch16_s / torch_s,
+            "jax_compile_s": compile_bf16_s,
+        }
+    if args.compile_seq_lens:
+        row["jax_compile_s_by_seq_len"] = {
+            str(t): jax_step(case_config(name, t), params, make_batch(case_config(name, t)))[1]
+            for t in args.compile_seq_lens
+        }
+    if args.profile == "always" or (args.profile == "auto" and row["ratio"] > GOAL):
+        row["jax_profile"] = profile_step(jax_f32)
+    print_row(name, row)
     return row
 
 
-def print_row(row: dict) -> None:
-    """Seconds per call; "compiled" is torch.compile, "-" where it was skipped."""
-    lines = (
-        ("train step", "jax_step_s", "torch_step_s", "torch_compile_step_s"),
-        ("rollout, B=1", "jax_rollout_latency_s", "torch_rollout_latency_s",
-         "torch_compile_rollout_latency_s"),
-    )  # fmt: skip
-    print(f"  {'':14}{'JAX':>10}{'PyTorch':>10}{'compiled':>10}{'JAX/PyTorch':>13}")
-    for name, jax_key, torch_key, compiled_key in lines:
-        compiled = f"{row[compiled_key]:10.3f}" if compiled_key in row else f"{'-':>10}"
-        ratio = row[jax_key] / row[torch_key]
-        print(f"  {name:14}{row[jax_key]:10.3f}{row[torch_key]:10.3f}{compiled}{ratio:13.2f}")
+def _with_weights(net, config, batch, layout: str, bf16: bool, threads: int):
+    """A torch step on a fresh copy of `net` (its own parameters and Adam state)."""
+    copy = torch_ref.Predictor(config)
+    copy.load_state_dict(net.state_dict())
+    return torch_step(config, copy, batch, layout == "channels_last", bf16, threads)
+
+
+def _variants(times: dict) -> str:
+    return ", ".join(f"{v.replace('/', ' ')} threads {s:.3f}" for v, s in times.items())
+
+
+def print_row(name: str, row: dict) -> None:
     print(
-        f"  JAX compile {row['jax_compile_s']:.1f} s (train step), "
-        f"{row['jax_rollout_compile_s']:.1f} s (rollout)"
-        + (
-            f"; torch.compile first step {row['torch_compile_first_step_s']:.1f} s"
-            if "torch_compile_first_step_s" in row
-            else ""
-        )
+        f"  float32 train step: JAX {row['jax_step_s']:.3f} s, PyTorch {row['torch_step_s']:.3f} s "
+        f"({row['torch_layout']}, {row['torch_threads']} threads), JAX/PyTorch "
+        f"{row['ratio']:.2f} (goal {GOAL})\n"
+        f"  PyTorch variants: {_variants(row['torch_variants_s'])}\n"
+        f"  {row['gflop_per_step']:.1f} GFLOP/step: JAX {row['jax_gflops']:.1f}, PyTorch "
+        f"{row['torch_gflops']:.1f} GFLOP/s; matmul peak {row['matmul_peak_gflops']:.0f} GFLOP/s\n"
+        f"  JAX compile {row['jax_compile_s']:.1f} s; load average "
+        f"{row['load_average'][0]:.1f} -> {row['load_average'][1]:.1f}"
     )
+    if "bf16" in row:
+        r = row["bf16"]
+        print(
+            f"  bfloat16: JAX {r['jax_step_s']:.3f} s ({r['jax_vs_jax_f32']:.2f}x its f32), "
+            f"PyTorch autocast {r['torch_step_s']:.3f} s ({r['torch_vs_torch_f32']:.2f}x its f32, "
+            f"{r['torch_layout']}, {r['torch_threads']} threads), JAX/PyTorch {r['ratio']:.2f}\n"
+            f"  PyTorch autocast variants: {_variants(r['torch_variants_s'])}"
+        )
+    if "jax_compile_s_by_seq_len" in row:
+        by_t = ", ".join(f"T={t}: {s:.1f} s" for t, s in row["jax_compile_s_by_seq_len"].items())
+        print(f"  JAX train-step compile by sequence length: {by_t}")
+    if "jax_profile" in row:
+        print("  JAX step, share of summed XLA thunk time by kind:")
+        for kind, share in row["jax_profile"]["by_kind"].items():
+            print(f"    {kind:40} {100 * share:5.1f} %")
+        print("  top operations:")
+        for op, share in row["jax_profile"]["top_ops"].items():
+            print(f"    {op:40} {100 * share:5.1f} %")
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--json", help="write {size: {jax_step_s, torch_step_s, ratio, ...}}")
-    parser.add_argument("--quick", action="store_true", help="smoke run: 32x32, width 1/8")
-    parser.add_argument("--repeats", type=int, default=3, help="timed runs after the warm-up")
+    parser.add_argument("--cases", default="64,256,quickstart", help="comma-separated")
+    parser.add_argument("--repeats", type=int, default=3, help="interleaved timed rounds")
     parser.add_argument(
-        "--no-compile", dest="compile", action="store_false", help="skip torch.compile"
+        "--json",
+        help='write {"64": {...}, "256": {...}, "quickstart": {...}}; cases of an existing FILE '
+        "that are not run now are kept",
     )
-    return parser.parse_args(argv)
+    parser.add_argument("--no-bf16", dest="bf16", action="store_false", help="skip the bf16 row")
+    parser.add_argument(
+        "--compile-seq-lens",
+        type=lambda s: [int(t) for t in s.split(",")] if s else [],
+        default=[],
+        help="also compile the JAX train step at these sequence lengths, e.g. 8,30",
+    )
+    parser.add_argument("--profile", choices=("auto", "always", "never"), default="auto")
+    args = parser.parse_args(argv)
+    args.cases = args.cases.split(",")
+    unknown = set(args.cases) - {"64", "256", "quickstart"}
+    if unknown:
+        parser.error(f"--cases: unknown {sorted(unknown)}; choose from 64, 256, quickstart")
+    return args
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse(sys.argv[1:] if argv is None else argv)
     print(
         f"jax {jax.__version__} ({jax.devices()[0].platform}), torch {torch.__version__} "
-        f"({torch.get_num_threads()} threads)"
+        f"(threads: {os.cpu_count()} and 1), compiler options {compiler.describe()}"
     )
-    results = {
-        str(size): run_case(size, batch, args)
-        for size, batch in (QUICK_CASES if args.quick else FULL_CASES).items()
-    }
+    results = {name: run_case(name, args) for name in args.cases}
     if args.json:
-        pathlib.Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
-        print(f"wrote {args.json}")
+        path = pathlib.Path(args.json)
+        # Cases measured by earlier runs stay; the cases run now replace theirs.
+        merged = json.loads(path.read_text()) if path.exists() else {}
+        merged.update(results)
+        path.write_text(json.dumps(merged, indent=2) + "\n")
+        print(f"wrote {', '.join(results)} to {args.json}")
     return 0
 
 

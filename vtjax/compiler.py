@@ -3,7 +3,7 @@ evaluates.
 
 Use `compiler.jit(fn, ...)` instead of `jax.jit(fn, ...)` for such functions: it passes
 `OPTIONS` as `compiler_options`, so the settings never depend on the user's `XLA_FLAGS`.
-`describe()` is what a run records in its metadata. The README's speed section explains each
+`describe()` is what a run records in its metadata. docs/speed.md explains each
 option and the measurement behind it.
 """
 
@@ -18,7 +18,7 @@ import jax
 OPTIONS: dict[str, str] = {
     # jaxlib 0.10 routes CPU convolutions through YNNPACK fusions by default; this keeps YNNPACK
     # for dots only and runs convolutions on XLA's Eigen kernels, which are faster forward and
-    # backward for this model's shapes (the README's speed section has the measurements).
+    # backward for this model's shapes (docs/speed.md has the measurements).
     "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT",
 }
 
