@@ -7,6 +7,11 @@ automatically when the run directory holds a checkpoint.
 The final evaluation prints the table and writes WORKDIR/eval/ as `evaluate.py --workdir
 WORKDIR` does (`--no-eval` skips it). Exit status: 0 done, 1 non-finite loss, 2 bad config, run
 directory, data or disk, 130 interrupted (saved).
+
+Training is data-parallel over every local device (`--set train.devices=N` for fewer). A
+multi-host run starts this command once per host with `--coordinator HOST:PORT
+--num-processes P --process-id I` (or the VTJAX_* variables, or under SLURM); process 0 alone
+writes the run directory's logs and the evaluation. See docs/scaling.md.
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from vtjax import checkpoint, data, evaluation, lock, training
+from vtjax import checkpoint, data, distributed, evaluation, lock, training
 from vtjax import config as config_lib
 from vtjax import run as run_lib
 
@@ -41,20 +46,24 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         action="store_true",
         help="skip the final evaluation of the best checkpoint on the test split",
     )
+    distributed.add_arguments(parser)
     return parser.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
+        distributed.initialize_from(args)  # before anything touches a JAX device
         config = config_lib.load(args.config, args.set)
-        result = training.train(config, args.workdir, overwrite=args.overwrite)
+        mesh = distributed.make_mesh(config.train.devices)
+        result = training.train(config, args.workdir, overwrite=args.overwrite, mesh=mesh)
         if result.status == "interrupted":
             return 130
         best = "n/a" if result.best_val_mae is None else f"{result.best_val_mae:.4f}"
-        print(f"trained to step {result.step}; best validation MAE {best}")
+        if distributed.is_main_process():
+            print(f"trained to step {result.step}; best validation MAE {best}")
         if not args.no_eval:
-            evaluation.evaluate(args.workdir)
+            evaluation.evaluate(args.workdir, mesh=mesh)
     except (
         config_lib.ConfigError,
         run_lib.RunDirError,
@@ -67,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     except training.NonFiniteLoss as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+    finally:
+        distributed.shutdown()
     return 0
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from _run_helpers import ROOT, load_cli, overrides, rows, tiny_config
 
-from vtjax import checkpoint, data, train_step, training
+from vtjax import checkpoint, data, distributed, train_step, training
 from vtjax import config as config_lib
 from vtjax import run as run_lib
 
@@ -76,7 +76,7 @@ def test_a_run_logs_validates_and_keeps_latest_and_best(uninterrupted, synthetic
     assert data.ActionStats.from_dict(meta["action_stats"]).mean.shape == (6,)
     assert meta["iterator"] == {"epoch": 1, "position": 2}
     # one compiled step served every update
-    assert train_step.make_train_step(run_config)._cache_size() == 1
+    assert train_step.make_train_step(run_config, distributed.make_mesh(0))._cache_size() == 1
 
 
 def test_resuming_a_shorter_run_reproduces_the_uninterrupted_one(
@@ -93,7 +93,9 @@ def test_resuming_a_shorter_run_reproduces_the_uninterrupted_one(
     assert_same_params(second.state.params, full.state.params)
     assert_same_params(second.state.opt_state, full.state.opt_state)
     # the restored state hit the step compiled for the fresh one
-    assert train_step.make_train_step(config(synthetic))._cache_size() == 1
+    assert (
+        train_step.make_train_step(config(synthetic), distributed.make_mesh(0))._cache_size() == 1
+    )
 
 
 def test_ctrl_c_saves_and_the_rerun_continues_identically(

@@ -8,7 +8,8 @@ batch `train.batch_size` is split over the `data` axis, and each process reads o
 (`process_rows`) of every global batch. `jax.jit` with these shardings then computes the same
 step as one device: XLA inserts the gradient reduction itself.
 
-    distributed.initialize(coordinator, num_processes, process_id)   # before any other JAX use
+    distributed.add_arguments(parser)              # --coordinator, --num-processes, --process-id
+    distributed.initialize_from(args)              # before any other JAX use
     mesh = distributed.make_mesh(config.train.devices)
     distributed.check_batch(config.train.batch_size, mesh)
     state = distributed.replicate(state, mesh)
@@ -23,8 +24,10 @@ task per GPU). Otherwise the run is one process and nothing is initialised.
 
 from __future__ import annotations
 
+import argparse
+import math
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import jax
@@ -39,6 +42,8 @@ ENV_COORDINATOR = "VTJAX_COORDINATOR"
 ENV_NUM_PROCESSES = "VTJAX_NUM_PROCESSES"
 ENV_PROCESS_ID = "VTJAX_PROCESS_ID"
 _SLURM_TASKS = "SLURM_NTASKS"
+# The longest error message process 0 shares with the others (`on_main`).
+_MESSAGE_BYTES = 16384
 _SLURM_STEP = ("SLURM_JOB_ID", "SLURM_STEP_NODELIST", "SLURM_PROCID", "SLURM_LOCALID")
 
 
@@ -131,6 +136,22 @@ def initialize(
     return False
 
 
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The multi-host flags of a CLI (`initialize_from` reads them; `VTJAX_*` fill the gaps)."""
+    group = parser.add_argument_group(
+        "multi-host run (docs/scaling.md; or the VTJAX_COORDINATOR, VTJAX_NUM_PROCESSES, "
+        "VTJAX_PROCESS_ID variables)"
+    )
+    group.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0")
+    group.add_argument("--num-processes", type=int, metavar="P", help="processes of the run")
+    group.add_argument("--process-id", type=int, metavar="I", help="this process, 0..P-1")
+
+
+def initialize_from(args: argparse.Namespace, environ: Mapping[str, str] = os.environ) -> bool:
+    """`initialize` with the flags `add_arguments` added; call it before any JAX device use."""
+    return initialize(args.coordinator, args.num_processes, args.process_id, environ)
+
+
 def shutdown() -> None:
     """Leaves the multi-host run, if this process joined one (call it at the CLI's end)."""
     if jax.distributed.is_initialized():
@@ -140,6 +161,70 @@ def shutdown() -> None:
 def is_main_process() -> bool:
     """True on process 0, the one that writes logs, metrics and plots."""
     return jax.process_index() == 0
+
+
+def on_main(fn: Callable[[], Any], errors: tuple[type[Exception], ...]) -> Any:
+    """Runs `fn()` on process 0 alone (the workdir lock and the files only it writes) and
+    returns its result there (None elsewhere). Every process then stops with what process 0
+    raised: an error of a type in `errors` with the same type and message, any other as a
+    RuntimeError quoting it, so a refused multi-host run ends everywhere with one message
+    instead of leaving the other processes waiting in their first collective."""
+    if jax.process_count() == 1:
+        return fn()
+    result, failure = None, None
+    if is_main_process():
+        try:
+            result = fn()
+        except Exception as error:  # shared with the other processes below, then re-raised
+            failure = error
+    kind = 0
+    if failure is not None:
+        matches = [i for i, cls in enumerate(errors) if isinstance(failure, cls)]
+        kind = matches[0] + 1 if matches else len(errors) + 1
+    text = np.zeros(_MESSAGE_BYTES, np.uint8)
+    encoded = np.frombuffer(str(failure or "").encode()[:_MESSAGE_BYTES], np.uint8)
+    text[: len(encoded)] = encoded
+    from jax.experimental import multihost_utils
+
+    shared = multihost_utils.broadcast_one_to_all({"kind": np.int32(kind), "text": text})
+    if failure is not None:
+        raise failure
+    kind = int(shared["kind"])
+    if kind == 0:
+        return result
+    message = bytes(shared["text"]).rstrip(b"\0").decode(errors="replace")
+    if kind <= len(errors):
+        raise errors[kind - 1](message)
+    raise RuntimeError(f"process 0 failed: {message}")
+
+
+def from_main(make: Callable[[], Any], shapes: Callable[[], Any]) -> Any:
+    """What `make()` computes on process 0, on every process (numpy leaves; `make()` itself
+    with one process). The others never call `make`; `shapes()` gives them its shapes and
+    dtypes (e.g. `jax.eval_shape`).
+
+    This is how a fresh run's initial state reaches every process: `state.init_state` commits
+    it to global device 0, which only process 0 holds, and process 0's values are then those of
+    a one-process run bit for bit.
+    """
+    if jax.process_count() == 1:
+        return make()
+    if is_main_process():
+        tree = jax.tree.map(np.asarray, make())
+    else:
+        tree = jax.tree.map(lambda shape: np.zeros(shape.shape, shape.dtype), shapes())
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.broadcast_one_to_all(tree)
+
+
+def any_process(flag: bool) -> bool:
+    """Whether `flag` is true on any process of the run (every process must call it)."""
+    if jax.process_count() == 1:
+        return flag
+    from jax.experimental import multihost_utils
+
+    return bool(np.any(multihost_utils.process_allgather(np.bool_(flag))))
 
 
 def make_mesh(devices: int = 0) -> Mesh:
@@ -196,6 +281,27 @@ def process_rows(batch_size: int) -> slice:
     count = jax.process_count()
     local = batch_size // count
     return slice(jax.process_index() * local, (jax.process_index() + 1) * local)
+
+
+def padded_size(batch_size: int, mesh: Mesh) -> int:
+    """The smallest batch of at least `batch_size` rows that splits evenly over the mesh (an
+    evaluation batch is padded to it; its padding rows weigh 0)."""
+    return math.ceil(batch_size / mesh.size) * mesh.size
+
+
+def local_rows(batch: dict, batch_size: int) -> dict:
+    """This process's rows (`process_rows`) of the global host batch `{name: [batch_size, ...]}`
+    that every process holds whole (evaluation reads every window on every process)."""
+    return {name: np.asarray(value)[process_rows(batch_size)] for name, value in batch.items()}
+
+
+def gather(array: jax.Array) -> np.ndarray:
+    """The whole of a global array as numpy on every process (all of them must call it)."""
+    if array.is_fully_addressable:
+        return np.asarray(array)
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(array, tiled=True))
 
 
 def place_batch(local: dict, mesh: Mesh) -> dict:

@@ -7,7 +7,8 @@ windows.
 
 `evaluate()` restores the best checkpoint of a run and writes `DIR/eval/` (or
 `DIR/eval-<split>[-occluded]/`): metrics.json, per_step.csv, per_step.png, samples.png and one
-GIF per shown sample (`vtjax.reports`).
+GIF per shown sample (`vtjax.reports`). On a device mesh (`vtjax.distributed`) every process of
+the run scores the windows together and process 0 alone writes and prints the report.
 """
 
 from __future__ import annotations
@@ -15,9 +16,10 @@ from __future__ import annotations
 import pathlib
 
 import numpy as np
+from jax.sharding import Mesh
 
 from vtjax import config as config_lib
-from vtjax import data, reports, scores
+from vtjax import data, distributed, reports, scores
 from vtjax import run as run_lib
 from vtjax.config import Config
 
@@ -52,12 +54,14 @@ def evaluate(
     occlude: bool | None = None,
     out: str | pathlib.Path | None = None,
     data_root: str | pathlib.Path | None = None,
+    mesh: Mesh | None = None,
 ) -> dict:
     """Scores the best checkpoint of a run on a split and writes the report. `data_root` is
-    where the run's dataset is now, when it moved since training. Returns the contents of
-    metrics.json."""
+    where the run's dataset is now, when it moved since training. With a `mesh`, every process
+    of the run must call this; the windows are scored through the mesh (None: on the default
+    device). Returns the contents of metrics.json (on every process)."""
     workdir = pathlib.Path(workdir)
-    params, trained, meta, kind = run_lib.restore_best(workdir)
+    params, trained, meta, kind = run_lib.restore_best(workdir, mesh=mesh)
     split = split or trained.eval.split
     occlude = trained.data.occlude if occlude is None else occlude
     config = config_lib.replace(trained, data={"occlude": occlude})
@@ -72,7 +76,8 @@ def evaluate(
         moved_hint="If the dataset moved, pass its new folder: "
         f"python evaluate.py --workdir {workdir} --data PATH",
     )
-    destination = run_lib.writable(out or output_dir(workdir, trained, split, occlude), "--out")
+    destination = pathlib.Path(out or output_dir(workdir, trained, split, occlude))
+    distributed.on_main(lambda: run_lib.writable(destination, "--out"), run_lib.USER_ERRORS)
     iterator = run_lib.split_iterator(config, run_data, split)
     results, windows, samples = scores.score_split(
         params,
@@ -83,6 +88,7 @@ def evaluate(
         trial_names=iterator.trial_names,
         total=len(iterator),
         label=f"eval {split}",
+        mesh=mesh,
     )
     report = {
         **{method: results[method] for method in scores.METHODS},
@@ -96,10 +102,16 @@ def evaluate(
         "target": config.model.target,
         "config": config.name,
     }
-    try:
-        reports.write_report(destination, report, samples, config)
-    except OSError as err:
-        raise run_lib.write_error(destination, err, "Free space or pass another --out.") from None
-    print(reports.format_table(report))
-    print(f"wrote {destination}/")
+
+    def write() -> None:
+        try:
+            reports.write_report(destination, report, samples, config)
+        except OSError as err:
+            raise run_lib.write_error(
+                destination, err, "Free space or pass another --out."
+            ) from None
+        print(reports.format_table(report))
+        print(f"wrote {destination}/")
+
+    distributed.on_main(write, run_lib.USER_ERRORS)
     return report

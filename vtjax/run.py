@@ -18,6 +18,11 @@ process holds `DIR`'s lock (`vtjax.lock`) while it trains or converts into it; e
 reads the checkpoints and writes its own folder, so it takes no lock and may run beside
 training.
 
+A run is data-parallel over a device mesh (`vtjax.distributed`, docs/scaling.md). In a run of
+several processes, process 0 alone applies the workdir policy, holds the lock and writes
+config.json and metrics.jsonl; the others wait for it and stop with its error if it refuses.
+All of them read the data and restore and save the checkpoints together.
+
 Data set-up (`setup_data`) is root -> dataset -> splits -> action statistics -> iterators; a
 resumed run or an evaluation takes the splits and statistics from the checkpoint instead.
 """
@@ -37,8 +42,9 @@ from typing import Any
 
 import jax
 import numpy as np
+from jax.sharding import Mesh
 
-from vtjax import checkpoint, compiler, data, lock
+from vtjax import checkpoint, compiler, data, distributed, lock
 from vtjax import config as config_lib
 from vtjax import state as state_lib
 from vtjax.config import Config
@@ -47,6 +53,16 @@ from vtjax.config import Config
 class RunDirError(RuntimeError):
     """A run directory or output folder cannot be used as asked; the message says why and what
     to do."""
+
+
+# What process 0 may refuse a run with, passed on to the others by `distributed.on_main`.
+USER_ERRORS = (
+    RunDirError,
+    lock.LockError,
+    config_lib.ConfigError,
+    data.DataError,
+    checkpoint.CheckpointError,
+)
 
 
 # --------------------------------------------------------------------------------------------
@@ -96,7 +112,10 @@ def _holds_files(folder: pathlib.Path) -> bool:
 
 
 def _has_checkpoint(workdir: pathlib.Path) -> bool:
-    return any(any((workdir / "checkpoints" / kind).glob("*")) for kind in checkpoint.KINDS)
+    """Whether `workdir` holds a checkpoint step folder, intact or not (a save killed before
+    its commit leaves only a temporary folder, which is none)."""
+    with checkpoint.Checkpoints(workdir) as checkpoints:
+        return any(checkpoints.steps(kind) for kind in checkpoint.KINDS)
 
 
 def config_differences(saved: dict, requested: dict, prefix: str = "") -> list[str]:
@@ -284,7 +303,8 @@ def _iterator(config: Config, run_data: RunData, split_name: str, **kwargs) -> d
 
 
 def train_iterator(config: Config, run_data: RunData) -> data.WindowIterator:
-    """The shuffled, endless training batches of `train.batch_size` windows."""
+    """The shuffled, endless training batches of `train.batch_size` windows; this process
+    reads its rows (`distributed.process_rows`) of each."""
     t = config.train
     return _iterator(
         config,
@@ -294,13 +314,16 @@ def train_iterator(config: Config, run_data: RunData) -> data.WindowIterator:
         seed=t.seed,
         shuffle=True,
         drop_remainder=True,
+        process_index=jax.process_index(),
+        process_count=jax.process_count(),
     )
 
 
 def split_iterator(
     config: Config, run_data: RunData, split_name: str, batch_size: int | None = None
 ) -> data.WindowIterator:
-    """One pass over the windows of a split in a fixed order (the last batch may be short)."""
+    """One pass over the windows of a split in a fixed order (the last batch may be short).
+    Every process reads whole batches: `vtjax.scores` pads them and places each process's rows."""
     return _iterator(
         config,
         run_data,
@@ -324,11 +347,17 @@ def run_meta(
     rng,
     best_val_mae: float | None,
     val: dict | None,
+    mesh: Mesh | None = None,
 ) -> dict:
     """The JSON metadata stored beside every checkpoint of a run (what resume and evaluation
-    read back), with the compiler settings and device counts it ran with."""
+    read back), with the compiler settings and the device and process counts of the `mesh`
+    it ran on (without one: of the whole machine)."""
     from vtjax import __version__
 
+    devices, processes = jax.device_count(), jax.process_count()
+    if mesh is not None:
+        counts = distributed.describe(mesh)
+        devices, processes = counts["devices"], counts["processes"]
     return {
         "step": step,
         "config": config_lib.to_dict(config),
@@ -341,18 +370,21 @@ def run_meta(
         "val": val,
         "vtjax_version": __version__,
         "compiler": compiler.describe(),
-        "device_count": jax.device_count(),
-        "process_count": jax.process_count(),
+        "device_count": devices,
+        "process_count": processes,
     }
 
 
 class MetricsLog:
     """Appends JSON rows to `DIR/metrics.jsonl`. Opening it for a run that continues after
     step `keep` (0: a fresh start) moves the rows of later steps, which are about to be redone,
-    to `metrics.orphaned.jsonl`, so the log never holds a step twice or out of order."""
+    to `metrics.orphaned.jsonl`, so the log never holds a step twice or out of order. A log
+    that is not `enabled` (on the processes other than 0) touches no file and drops its rows."""
 
-    def __init__(self, path: pathlib.Path, keep: int):
-        self.path = path
+    def __init__(self, path: pathlib.Path, keep: int, enabled: bool = True):
+        self.path, self.file = path, None
+        if not enabled:
+            return
         try:
             self._truncate(keep)
             self.file = path.open("a")
@@ -380,6 +412,8 @@ class MetricsLog:
             write_atomically(self.path, "".join(kept))
 
     def write(self, row: dict) -> None:
+        if self.file is None:
+            return
         try:
             self.file.write(json.dumps(row) + "\n")
             self.file.flush()
@@ -389,6 +423,8 @@ class MetricsLog:
             ) from None
 
     def close(self) -> None:
+        if self.file is None:
+            return
         with contextlib.suppress(OSError):  # a failed write was reported already
             self.file.close()
 
@@ -399,11 +435,13 @@ class MetricsLog:
 
 @dataclasses.dataclass
 class Run:
-    """An open run directory: held locked, its data set up, its checkpoints at hand.
-    `restored` is the checkpoint it continues from (None for a fresh start)."""
+    """An open run directory: held locked, its data set up, its checkpoints at hand, on the
+    device `mesh`. `restored` is the checkpoint it continues from (None for a fresh start),
+    its state already replicated on the mesh."""
 
     config: Config
     workdir: pathlib.Path
+    mesh: Mesh
     data: RunData
     checkpoints: checkpoint.Checkpoints
     restored: checkpoint.Restored | None
@@ -419,20 +457,32 @@ def open_run(
     *,
     overwrite: bool = False,
     stats: data.ActionStats | None = None,
+    mesh: Mesh | None = None,
 ) -> Iterator[Run]:
     """Opens `workdir` for training `config` (see the module doc): locked for the duration,
-    resumed from its newest intact checkpoint if it has one. `stats` fixes the action
-    statistics of a fresh run (a converted model's). config.json is written only after the
-    data and iterators are set up."""
+    resumed from its newest intact checkpoint if it has one, restored straight onto `mesh`
+    (default: `distributed.make_mesh(train.devices)`, whatever mesh wrote the checkpoint).
+    A `train.batch_size` that does not split over the mesh is a ConfigError before anything is
+    touched. `stats` fixes the action statistics of a fresh run (a converted model's).
+    config.json is written only after the data and iterators are set up."""
     workdir = resolve_workdir(workdir)
-    if overwrite:
-        archive_used(workdir)
-    # The lock creates a missing workdir, and removes it again if the run leaves it empty.
-    with lock.WorkdirLock(workdir), contextlib.ExitStack() as stack:
-        check_workdir(workdir, config)
-        writable(workdir, "--workdir")
+    mesh = mesh or distributed.make_mesh(config.train.devices)
+    distributed.check_batch(config.train.batch_size, mesh)
+    with contextlib.ExitStack() as stack:
+
+        def claim() -> None:
+            if overwrite:
+                archive_used(workdir)
+            # The lock creates a missing workdir, and removes it again if the run leaves it
+            # empty.
+            stack.enter_context(lock.WorkdirLock(workdir))
+            check_workdir(workdir, config)
+            writable(workdir, "--workdir")
+
+        distributed.on_main(claim, USER_ERRORS)
         checkpoints = stack.enter_context(checkpoint.Checkpoints(workdir, config.train.max_to_keep))
-        restored = checkpoints.restore_intact(state_lib.abstract_state(config))
+        like = distributed.replicated_shapes(state_lib.abstract_state(config), mesh)
+        restored = checkpoints.restore_intact(like)
         if restored is None:
             run_data = setup_data(config, stats=stats)
         else:
@@ -451,24 +501,31 @@ def open_run(
             validation = stack.enter_context(
                 contextlib.closing(split_iterator(config, run_data, "val"))
             )
-        try:
-            write_atomically(
-                workdir / "config.json", json.dumps(config_lib.to_dict(config), indent=2) + "\n"
-            )
-        except OSError as err:
-            raise write_error(
-                workdir / "config.json", err, "Free space or choose another --workdir."
-            ) from None
-        log = MetricsLog(workdir / "metrics.jsonl", restored.step if restored else 0)
+        metrics, keep = workdir / "metrics.jsonl", restored.step if restored else 0
+
+        def record() -> MetricsLog:
+            try:
+                write_atomically(
+                    workdir / "config.json",
+                    json.dumps(config_lib.to_dict(config), indent=2) + "\n",
+                )
+            except OSError as err:
+                raise write_error(
+                    workdir / "config.json", err, "Free space or choose another --workdir."
+                ) from None
+            return MetricsLog(metrics, keep)
+
+        log = distributed.on_main(record, USER_ERRORS) or MetricsLog(metrics, keep, enabled=False)
         stack.callback(log.close)
-        yield Run(config, workdir, run_data, checkpoints, restored, train, validation, log)
+        yield Run(config, workdir, mesh, run_data, checkpoints, restored, train, validation, log)
 
 
 def restore_best(
-    workdir: str | pathlib.Path, kind: str | None = None
+    workdir: str | pathlib.Path, kind: str | None = None, mesh: Mesh | None = None
 ) -> tuple[Any, Config, dict, str]:
     """(params, config, meta, kind) of a run's newest intact best checkpoint, else of its newest
-    intact latest one (or only of `kind`); damaged steps are reported and skipped."""
+    intact latest one (or only of `kind`); damaged steps are reported and skipped. The params
+    are replicated on `mesh` when one is given (every process of the run must call this)."""
     workdir = pathlib.Path(workdir)
     config_file = workdir / "config.json"
     if not _has_checkpoint(workdir) or not config_file.is_file():
@@ -477,6 +534,8 @@ def restore_best(
             f"with python train.py --config configs/NAME --workdir {workdir}"
         )
     like = state_lib.abstract_state(config_lib.from_dict(json.loads(config_file.read_text())))
+    if mesh is not None:
+        like = distributed.replicated_shapes(like, mesh)
     kinds = ("best", "latest") if kind is None else (kind,)
     errors = []
     with checkpoint.Checkpoints(workdir) as checkpoints:

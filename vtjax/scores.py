@@ -19,8 +19,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 
-from vtjax import compiler, metrics, model, rollout, train_step
+from vtjax import compiler, distributed, metrics, model, rollout, train_step
 from vtjax import state as state_lib
 from vtjax.config import Config
 from vtjax.progress import Progress
@@ -128,11 +129,19 @@ def batch_scores(
 
 
 @functools.cache
-def _jitted_batch_scores(config: Config, context_frames: int, methods: tuple[str, ...]):
+def _jitted_batch_scores(
+    config: Config, context_frames: int, methods: tuple[str, ...], mesh: Mesh | None
+):
+    """`batch_scores` jitted; on a mesh, the batch and the predictions are split over `data`
+    and the per-window scores (small) come back replicated, so every process reads them all."""
+    fn = functools.partial(
+        batch_scores, config=config, context_frames=context_frames, methods=methods
+    )
+    if mesh is None:
+        return compiler.jit(fn)
+    replicated, rows = distributed.replicated(mesh), distributed.rows(mesh)
     return compiler.jit(
-        functools.partial(
-            batch_scores, config=config, context_frames=context_frames, methods=methods
-        )
+        fn, in_shardings=(replicated, rows, replicated), out_shardings=(replicated, rows)
     )
 
 
@@ -210,6 +219,7 @@ def score_split(
     trial_names: list[str] | None = None,
     total: int | None = None,
     label: str = "eval",
+    mesh: Mesh | None = None,
 ) -> tuple[dict, int, list[dict]]:
     """Rolls out every batch and averages the scores per step.
 
@@ -217,31 +227,49 @@ def score_split(
     samples). `shown` are window indices in iteration order; each shown sample is a dict with
     "trial" (a name from `trial_names`), "start", "truth" `[T, H, W, C]` and "prediction"
     `[T-1, H, W, C]` (numpy).
+
+    On a `mesh` (`params` replicated on it) every process iterates the same whole batches:
+    each is padded to a size that splits over the devices (`distributed.padded_size`; the
+    padding weighs 0) and each process places its rows, so every process returns the same
+    scores. All processes of the run must call this together; only process 0 shows progress.
     """
-    fn = _jitted_batch_scores(state_lib.compile_key(config), context_frames, methods)
+    fn = _jitted_batch_scores(state_lib.compile_key(config), context_frames, methods, mesh)
     key = jax.random.PRNGKey(config.eval.seed)
     accumulator = Accumulator()
     shown = set(shown)
     samples: list[dict] = []
     windows = 0
-    progress = Progress(total, label, unit="batches") if total else None
+    shows_progress = total and distributed.is_main_process()
+    progress = Progress(total, label, unit="batches") if shows_progress else None
     batch_size = None
     for index, raw in enumerate(batches):
-        batch_size = batch_size or len(raw["action"])
+        if batch_size is None:
+            batch_size = len(raw["action"])
+            if mesh is not None:
+                batch_size = distributed.padded_size(batch_size, mesh)
         padded, weights = pad_batch(raw, batch_size)
-        batch = train_step.place_batch(model_batch(padded))
-        scores, predictions = fn(params, batch, jax.random.fold_in(key, index))
+        if mesh is None:
+            batch = train_step.place_batch(model_batch(padded))
+        else:
+            batch = train_step.place_batch(
+                distributed.local_rows(model_batch(padded), batch_size), mesh
+            )
+        # A host key: on a mesh, jit replicates it onto every process's devices.
+        window_key = np.asarray(jax.random.fold_in(key, index))
+        scores, predictions = fn(params, batch, window_key)
         accumulator.add(jax.device_get(scores), weights)
         n = len(raw["action"])
-        for i in range(n):
-            if windows + i in shown:
+        picked = [i for i in range(n) if windows + i in shown]
+        if picked:
+            predictions = distributed.gather(predictions)  # [B, T-1, H, W, C] on every process
+            for i in picked:
                 trial = int(raw["trial"][i])
                 samples.append(
                     {
                         "trial": trial_names[trial] if trial_names else str(trial),
                         "start": int(raw["start"][i]),
                         "truth": np.asarray(raw[config.model.target][i]),
-                        "prediction": np.asarray(predictions[i]),
+                        "prediction": predictions[i],
                     }
                 )
         windows += n

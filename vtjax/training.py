@@ -4,9 +4,16 @@
 
 The run directory and its policy (new, resumed, refused, `--overwrite`), the data set-up and
 the lock belong to `vtjax.run`. Metrics rows in `DIR/metrics.jsonl`: `{"split": "train",
-"step", "loss", "grad_norm", "steps_per_s", "time_s"}` every `train.log_every` steps and
-`{"split": "val", "step", "mae", "ssim", "psnr", "copy_last_frame_mae", "windows", "best"}`
-after each validation.
+"step", "loss", "grad_norm", "steps_per_s", "examples_per_s", "devices", "processes",
+"time_s"}` every `train.log_every` steps (`examples_per_s` counts windows of the global batch;
+`devices` and `processes` are the mesh's) and `{"split": "val", "step", "mae", "ssim", "psnr",
+"copy_last_frame_mae", "windows", "best"}` after each validation.
+
+The run is data-parallel over the mesh of `vtjax.run.open_run` (docs/scaling.md): the state is
+replicated on it, each step places this process's rows of the global batch, and validation
+scores its windows through the same mesh. On one device this is the single-device loop. In a
+run of several processes every process runs this loop in lockstep (steps, validation, the
+collective checkpoint saves); process 0 alone logs, shows progress and prints.
 
 Resume is automatic: when DIR holds an intact checkpoint, the newest one is restored
 (parameters, optimiser state, step, PRNG key, data-iterator position, normalisation statistics,
@@ -31,9 +38,10 @@ import threading
 import time
 
 import jax
+from jax.sharding import Mesh
 
+from vtjax import distributed, scores, train_step
 from vtjax import run as run_lib
-from vtjax import scores, train_step
 from vtjax import state as state_lib
 from vtjax.config import Config
 from vtjax.progress import Progress
@@ -111,39 +119,57 @@ def _every(step: int, interval: int, last: int) -> bool:
     return step % interval == 0 or step == last
 
 
-def _every(step: int, interval: int, last: int) -> bool:
-    return step % interval == 0 or step == last
-
-
-def train(config: Config, workdir: str | pathlib.Path, *, overwrite: bool = False) -> TrainResult:
-    """Trains `config` in `workdir` (resuming when it holds a checkpoint); see the module doc."""
-    with run_lib.open_run(config, workdir, overwrite=overwrite) as run:
+def train(
+    config: Config,
+    workdir: str | pathlib.Path,
+    *,
+    overwrite: bool = False,
+    mesh: Mesh | None = None,
+) -> TrainResult:
+    """Trains `config` in `workdir` (resuming when it holds a checkpoint) on `mesh` (default:
+    `distributed.make_mesh(train.devices)`); see the module doc."""
+    with run_lib.open_run(config, workdir, overwrite=overwrite, mesh=mesh) as run:
         return _loop(run)
 
 
 def _loop(run: run_lib.Run) -> TrainResult:
     config, checkpoints, log, iterator = run.config, run.checkpoints, run.log, run.train
-    t = config.train
+    t, mesh = config.train, run.mesh
+    counts = distributed.describe(mesh)
+    main = distributed.is_main_process()
     restored = run.restored
     if restored is None:
-        state, best = state_lib.init_state(config), None
+        fresh = distributed.from_main(
+            lambda: state_lib.init_state(config), lambda: state_lib.abstract_state(config)
+        )
+        state, best = distributed.replicate(fresh, mesh), None
     else:
         state, best = restored.state, restored.meta["best_val_mae"]
-        print(
-            f"resuming {run.workdir} from step {restored.step} ({restored.kind})", file=sys.stderr
-        )
+        if main:
+            print(
+                f"resuming {run.workdir} from step {restored.step} ({restored.kind})",
+                file=sys.stderr,
+            )
 
     def save(kinds: tuple[str, ...], step: int, position, val: dict | None) -> None:
         nonlocal saved
-        meta = run_lib.run_meta(config, run.data, step, position, state.rng, best, val)
+        meta = run_lib.run_meta(config, run.data, step, position, state.rng, best, val, mesh)
         for kind in kinds:
             checkpoints.save(kind, step, state, meta)
         saved = (step, checkpoints.path("latest", step))
 
-    step_fn = train_step.make_train_step(config)
+    def stopping(stop: StopFlag, step: int) -> bool:
+        """Whether to stop before the next step. The processes of a multi-host run must stop
+        at the same step, so they agree on Ctrl-C at logged steps only: agreeing is a
+        collective, which waits for the step in flight instead of queueing the next one."""
+        if counts["processes"] == 1:
+            return stop.requested
+        return _every(step, t.log_every, t.steps) and distributed.any_process(stop.requested)
+
+    step_fn = train_step.make_train_step(config, mesh)
     step = int(state.step)
     saved = None
-    progress = Progress(t.steps, "train")
+    progress = Progress(t.steps, "train") if main else None
     pending: list[tuple[int, dict]] = []
     last_log = (time.perf_counter(), step)
     started = time.perf_counter()
@@ -166,18 +192,22 @@ def _loop(run: run_lib.Run) -> TrainResult:
                         "loss": loss,
                         "grad_norm": float(out["grad_norm"]),
                         "steps_per_s": rate,
+                        "examples_per_s": rate * t.batch_size,
+                        "devices": counts["devices"],
+                        "processes": counts["processes"],
                         "time_s": now - started,
                     }
                 )
-            progress.update(done, loss=loss)
+            if progress:
+                progress.update(done, loss=loss)
         pending.clear()
 
     with StopFlag() as stop:
         try:
             position = iterator.get_state()
             batches = iterator.batches()
-            while step < t.steps and not stop.requested:
-                batch = train_step.place_batch(train_step.train_batch(config, next(batches)))
+            while step < t.steps and not stopping(stop, step):
+                batch = train_step.place_batch(train_step.train_batch(config, next(batches)), mesh)
                 state, out = step_fn(state, batch)
                 step += 1
                 position = iterator.get_state()
@@ -192,7 +222,7 @@ def _loop(run: run_lib.Run) -> TrainResult:
                 drain()
                 val, kinds = None, ("latest",)
                 if validate and run.validation is not None:
-                    val = _validate(state.params, config, run.validation)
+                    val = _validate(state.params, config, run.validation, mesh)
                     if not math.isfinite(val["mae"]):
                         raise NonFiniteLoss(step, val["mae"], restore_point(saved, restored))
                     improved = best is None or val["mae"] < best
@@ -201,13 +231,14 @@ def _loop(run: run_lib.Run) -> TrainResult:
                     log.write({"split": "val", "step": step, **val, "best": improved})
                 save(kinds, step, position, val)
             drain()
-            status = "interrupted" if stop.requested and step < t.steps else "done"
+            status = "interrupted" if step < t.steps else "done"
             last = saved[0] if saved else restored.step if restored else None
             if last != step:
                 save(("latest",), step, position, None)
         finally:
-            progress.close()
-    if status == "interrupted":
+            if progress:
+                progress.close()
+    if status == "interrupted" and main:
         print(
             f"interrupted at step {step}; checkpoint saved. Run the same command again to resume.",
             file=sys.stderr,
@@ -215,9 +246,10 @@ def _loop(run: run_lib.Run) -> TrainResult:
     return TrainResult(status, step, state, run.workdir, best)
 
 
-def _validate(params, config: Config, iterator) -> dict:
+def _validate(params, config: Config, iterator, mesh: Mesh) -> dict:
     """Model and copy-last-frame scores on the first `train.eval_batches` validation batches
-    (always the same windows: the iterator is rewound first)."""
+    (always the same windows: the iterator is rewound first), computed through `mesh` on every
+    process."""
     iterator.set_state({"epoch": 0, "position": 0})
     results, windows, _ = scores.score_split(
         params,
@@ -225,6 +257,7 @@ def _validate(params, config: Config, iterator) -> dict:
         itertools.islice(iter(iterator), config.train.eval_batches),
         context_frames=config.eval.context_frames,
         methods=("model", "copy_last_frame"),
+        mesh=mesh,
     )
     row = {name: results["model"][f"{name}_mean"] for name in scores.SCORES}
     row["copy_last_frame_mae"] = results["copy_last_frame"]["mae_mean"]
