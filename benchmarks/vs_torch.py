@@ -1,7 +1,7 @@
 """The vtjax training step (JAX, jit) against its PyTorch reference (`vtjax.torch_ref`), eager.
 
     python benchmarks/vs_torch.py [--cases 64,256,quickstart] [--repeats 3] [--json FILE]
-        [--compile-seq-lens 8,30] [--no-bf16] [--profile auto|always|never]
+        [--compile-seq-lens 8,30] [--no-bf16] [--profile auto|always|never] [--torch-threads 2,1]
 
 Cases: "64" is the paper model (width 1.0, vision target, tactile condition, action, ConvLSTM +
 CBAM fusion) at 64x64 batch 8; "256" the same at 256x256 batch 1; "quickstart" the model of
@@ -12,11 +12,11 @@ A train step is rollout, loss, gradient and Adam update on both sides (JAX:
 `vtjax.train_step.make_train_step`, the function train.py runs; PyTorch: `zero_grad`, loss,
 `backward`, `Adam.step`). Same weights (converted from the torch module), same batch, one process.
 PyTorch runs in its default contiguous (NCHW) layout and in channels_last, each with as many
-threads as there are cores and with one thread (on a machine that other processes also load,
-PyTorch's OpenMP threads spin at every operation's barrier and two threads can be many times
-slower than one); `torch_step_s` is the fastest of these variants and the row says which. The
-bf16 row sets JAX `model.compute_dtype=bfloat16` against PyTorch under `torch.autocast("cpu",
-torch.bfloat16)` (its fastest variant).
+threads as there are cores and with one thread (`--torch-threads`: on a machine that other
+processes also load, PyTorch's OpenMP threads spin at every operation's barrier and two threads
+can be many times slower than one); `torch_step_s` is the fastest of these variants and the row
+says which. The bf16 row sets JAX `model.compute_dtype=bfloat16` against PyTorch under
+`torch.autocast("cpu", torch.bfloat16)` (its fastest variant).
 
 Every variant is compiled/warmed once, then the variants run interleaved, one call each per
 round, for `--repeats` rounds; times are medians. A PyTorch variant more than 1.5x slower than
@@ -260,7 +260,7 @@ def run_case(name: str, args) -> dict:
     for bf16 in (False, True) if args.bf16 else (False,):
         family = "torch_bf16" if bf16 else "torch"
         for layout in LAYOUTS:
-            for threads in sorted({os.cpu_count(), 1}, reverse=True):
+            for threads in args.torch_threads:
                 variant = f"{family}/{layout}/{threads}"
                 families[family].append(variant)
                 fns[variant] = _with_weights(net, config, batch, layout, bf16, threads)
@@ -382,6 +382,12 @@ def parse(argv: list[str]) -> argparse.Namespace:
         help="also compile the JAX train step at these sequence lengths, e.g. 8,30",
     )
     parser.add_argument("--profile", choices=("auto", "always", "never"), default="auto")
+    parser.add_argument(
+        "--torch-threads",
+        type=lambda s: [int(t) for t in s.split(",")],
+        default=sorted({os.cpu_count(), 1}, reverse=True),
+        help="PyTorch thread counts to try (default: the cores and 1), e.g. 1",
+    )
     args = parser.parse_args(argv)
     args.cases = args.cases.split(",")
     unknown = set(args.cases) - {"64", "256", "quickstart"}
@@ -394,7 +400,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse(sys.argv[1:] if argv is None else argv)
     print(
         f"jax {jax.__version__} ({jax.devices()[0].platform}), torch {torch.__version__} "
-        f"(threads: {os.cpu_count()} and 1), compiler options {compiler.describe()}"
+        f"(threads: {args.torch_threads}), compiler options {compiler.describe()}"
     )
     results = {name: run_case(name, args) for name in args.cases}
     if args.json:
