@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from vtjax import attribution, checkpoint, data, evaluation, explain, prediction
+from vtjax import attribution, checkpoint, data, distributed, evaluation, explain, prediction
 from vtjax import config as config_lib
 from vtjax import run as run_lib
 
@@ -52,6 +52,7 @@ def parse_evaluate(argv: list[str]) -> argparse.Namespace:
         help="also write explain/sample<i>_<trial>_<start>.png: ground truth, prediction, CDNA "
         "masks and kernels over time for the eval.num_samples shown windows",
     )
+    distributed.add_arguments(parser)
     return parser.parse_args(argv)
 
 
@@ -77,8 +78,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"wrote {len(predictions)} predicted frames to {args.out}/")
         else:
             args = parse_evaluate(argv)
+            distributed.initialize_from(args)  # before anything touches a JAX device
             where = dict(split=args.split, occlude=args.occlude or None, out=args.out)
-            evaluation.evaluate(args.workdir, **where, data_root=args.data)
+            mesh = distributed.make_mesh(0)
+            evaluation.evaluate(args.workdir, **where, data_root=args.data, mesh=mesh)
+            # The attribution and the pictures are scored by process 0 alone, which writes them.
+            if not distributed.is_main_process():
+                return 0
             if not args.no_attribution:
                 report = attribution.attribute(args.workdir, **where, data_root=args.data)
                 print(attribution.format_table(report))
@@ -97,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    finally:
+        distributed.shutdown()
     return 0
 
 

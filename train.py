@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from vtjax import checkpoint, data, distributed, evaluation, lock, training
+from vtjax import attribution, checkpoint, data, distributed, evaluation, lock, training
 from vtjax import config as config_lib
 from vtjax import run as run_lib
 
@@ -46,6 +46,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         action="store_true",
         help="skip the final evaluation of the best checkpoint on the test split",
     )
+    parser.add_argument(
+        "--no-attribution",
+        action="store_true",
+        help="in the final evaluation, skip the attribution (the ablated-input rollouts)",
+    )
     distributed.add_arguments(parser)
     return parser.parse_args(argv)
 
@@ -64,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"trained to step {result.step}; best validation MAE {best}")
         if not args.no_eval:
             evaluation.evaluate(args.workdir, mesh=mesh)
+            if not args.no_attribution and distributed.is_main_process():
+                print(attribution.format_table(attribution.attribute(args.workdir)))
     except (
         config_lib.ConfigError,
         run_lib.RunDirError,
