@@ -35,18 +35,15 @@ trials (`vtjax.stats.improvement`, one seed).
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import pathlib
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vtjax import compiler, data, evaluation, metrics, model, rollout, scores, stats
-from vtjax import config as config_lib
+from vtjax import compiler, evaluation, metrics, model, rollout, scores, stats
 from vtjax import run as run_lib
 from vtjax import state as state_lib
 from vtjax.config import Config
@@ -235,53 +232,6 @@ def differences(variants: dict) -> dict:
     return out
 
 
-@dataclasses.dataclass(frozen=True)
-class OpenedSplit:
-    """A run's best checkpoint with one split of its data, as an evaluation reads them."""
-
-    params: Any
-    config: Config  # the trained config with the evaluation's occlusion
-    meta: dict
-    kind: str  # "best", or "latest" when no best checkpoint is intact
-    split: str
-    names: list[str]
-    run_data: run_lib.RunData
-    destination: pathlib.Path  # the evaluation folder, checked writable
-
-
-def open_split(
-    workdir: str | pathlib.Path,
-    *,
-    split: str | None = None,
-    occlude: bool | None = None,
-    out: str | pathlib.Path | None = None,
-    data_root: str | pathlib.Path | None = None,
-) -> OpenedSplit:
-    """Restores the best checkpoint and sets up the data as `vtjax.evaluation.evaluate` does:
-    the run's own split and occlusion by default, the output folder it picks, and `data_root`
-    for a dataset that moved since training."""
-    workdir = pathlib.Path(workdir)
-    params, trained, meta, kind = run_lib.restore_best(workdir)
-    split = split or trained.eval.split
-    occlude = trained.data.occlude if occlude is None else occlude
-    config = config_lib.replace(trained, data={"occlude": occlude})
-    names = meta["splits"][split]
-    if not names:
-        raise data.DataError(f"the {split} split of this run is empty: evaluate another --split")
-    run_data = run_lib.setup_data(
-        config,
-        data_root or meta["data_root"],
-        meta["splits"],
-        data.ActionStats.from_dict(meta["action_stats"]),
-        moved_hint="If the dataset moved, pass its new folder: "
-        f"python evaluate.py --workdir {workdir} --data PATH",
-    )
-    destination = run_lib.writable(
-        out or evaluation.output_dir(workdir, trained, split, occlude), "--out"
-    )
-    return OpenedSplit(params, config, meta, kind, split, list(names), run_data, destination)
-
-
 def attribute(
     workdir: str | pathlib.Path,
     *,
@@ -297,7 +247,9 @@ def attribute(
     `vtjax.evaluation.evaluate` picks it) and returns its contents (module docstring).
     `data_root` is where the run's dataset is now, when it moved since training.
     """
-    opened = open_split(workdir, split=split, occlude=occlude, out=out, data_root=data_root)
+    opened = evaluation.open_split(
+        workdir, split=split, occlude=occlude, out=out, data_root=data_root
+    )
     params, config, meta, names = opened.params, opened.config, opened.meta, opened.names
     chosen = applicable(config) if variants is None else tuple(variants)
     unknown = [v for v in chosen if v not in applicable(config)]

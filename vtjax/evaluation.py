@@ -13,7 +13,9 @@ the run scores the windows together and process 0 alone writes and prints the re
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
+from typing import Any
 
 import numpy as np
 from jax.sharding import Mesh
@@ -47,7 +49,21 @@ def output_dir(workdir: pathlib.Path, config: Config, split: str, occlude: bool)
     return workdir / f"eval{suffix}"
 
 
-def evaluate(
+@dataclasses.dataclass(frozen=True)
+class OpenedSplit:
+    """A run's best checkpoint with one split of its data, as an evaluation reads them."""
+
+    params: Any
+    config: Config  # the trained config with the evaluation's occlusion
+    meta: dict
+    kind: str  # "best", or "latest" when no best checkpoint is intact
+    split: str
+    names: list[str]
+    run_data: run_lib.RunData
+    destination: pathlib.Path  # the evaluation folder, checked writable
+
+
+def open_split(
     workdir: str | pathlib.Path,
     *,
     split: str | None = None,
@@ -55,11 +71,10 @@ def evaluate(
     out: str | pathlib.Path | None = None,
     data_root: str | pathlib.Path | None = None,
     mesh: Mesh | None = None,
-) -> dict:
-    """Scores the best checkpoint of a run on a split and writes the report. `data_root` is
-    where the run's dataset is now, when it moved since training. With a `mesh`, every process
-    of the run must call this; the windows are scored through the mesh (None: on the default
-    device). Returns the contents of metrics.json (on every process)."""
+) -> OpenedSplit:
+    """Restores the best checkpoint (onto `mesh`, if given) and sets up the data of one split:
+    the run's own split and occlusion by default, the output folder `output_dir` picks (checked
+    writable by process 0), and `data_root` for a dataset that moved since training."""
     workdir = pathlib.Path(workdir)
     params, trained, meta, kind = run_lib.restore_best(workdir, mesh=mesh)
     split = split or trained.eval.split
@@ -78,6 +93,27 @@ def evaluate(
     )
     destination = pathlib.Path(out or output_dir(workdir, trained, split, occlude))
     distributed.on_main(lambda: run_lib.writable(destination, "--out"), run_lib.USER_ERRORS)
+    return OpenedSplit(params, config, meta, kind, split, list(names), run_data, destination)
+
+
+def evaluate(
+    workdir: str | pathlib.Path,
+    *,
+    split: str | None = None,
+    occlude: bool | None = None,
+    out: str | pathlib.Path | None = None,
+    data_root: str | pathlib.Path | None = None,
+    mesh: Mesh | None = None,
+) -> dict:
+    """Scores the best checkpoint of a run on a split and writes the report. `data_root` is
+    where the run's dataset is now, when it moved since training. With a `mesh`, every process
+    of the run must call this; the windows are scored through the mesh (None: on the default
+    device). Returns the contents of metrics.json (on every process)."""
+    opened = open_split(
+        workdir, split=split, occlude=occlude, out=out, data_root=data_root, mesh=mesh
+    )
+    config, meta, split, destination = opened.config, opened.meta, opened.split, opened.destination
+    names, run_data, params, kind = opened.names, opened.run_data, opened.params, opened.kind
     iterator = run_lib.split_iterator(config, run_data, split)
     results, windows, samples = scores.score_split(
         params,

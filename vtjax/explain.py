@@ -29,7 +29,7 @@ import pathlib
 import cv2
 import numpy as np
 
-from vtjax import attribution, evaluation, model, rollout, scores
+from vtjax import evaluation, model, rollout, scores
 from vtjax import run as run_lib
 
 MIN_TILE = 64  # frames smaller than this are enlarged (nearest) to at least this height
@@ -212,7 +212,7 @@ def explain(
 ) -> list[pathlib.Path]:
     """Writes the pictures of the shown windows of a split to `<evaluation folder>/explain/`
     (the folder `vtjax.evaluation.evaluate` writes, or `out`); returns their paths."""
-    opened = attribution.open_split(
+    opened = evaluation.open_split(
         workdir, split=split, occlude=occlude, out=out, data_root=data_root
     )
     iterator = run_lib.split_iterator(opened.config, opened.run_data, opened.split, batch_size=1)
