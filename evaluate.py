@@ -82,8 +82,12 @@ def main(argv: list[str] | None = None) -> int:
             where = dict(split=args.split, occlude=args.occlude or None, out=args.out)
             mesh = distributed.make_mesh(0)
             evaluation.evaluate(args.workdir, **where, data_root=args.data, mesh=mesh)
-            # The attribution and the pictures are scored by process 0 alone, which writes them.
-            if not distributed.is_main_process():
+            if not distributed.is_single_process():
+                if distributed.is_main_process() and not args.no_attribution:
+                    print(
+                        attribution.SINGLE_PROCESS_ONLY.format(workdir=args.workdir),
+                        file=sys.stderr,
+                    )
                 return 0
             if not args.no_attribution:
                 report = attribution.attribute(args.workdir, **where, data_root=args.data)

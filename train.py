@@ -69,8 +69,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"trained to step {result.step}; best validation MAE {best}")
         if not args.no_eval:
             evaluation.evaluate(args.workdir, mesh=mesh)
-            if not args.no_attribution and distributed.is_main_process():
+            attribute = not args.no_attribution
+            if attribute and distributed.is_single_process():
                 print(attribution.format_table(attribution.attribute(args.workdir)))
+            elif attribute and distributed.is_main_process():
+                print(attribution.SINGLE_PROCESS_ONLY.format(workdir=args.workdir), file=sys.stderr)
     except (
         config_lib.ConfigError,
         run_lib.RunDirError,

@@ -49,6 +49,12 @@ from vtjax import state as state_lib
 from vtjax.config import Config
 from vtjax.progress import Progress
 
+# The attribution (and the explanation pictures) restore and score a run in one process; a
+# multi-host run's CLIs print this instead.
+SINGLE_PROCESS_ONLY = (
+    "attribution skipped: it runs in a single process; score it with "
+    "python evaluate.py --workdir {workdir}"
+)
 VARIANTS = (
     "model",
     "condition_zeroed",

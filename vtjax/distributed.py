@@ -158,6 +158,11 @@ def shutdown() -> None:
         jax.distributed.shutdown()
 
 
+def is_single_process() -> bool:
+    """True unless this process is one of several of a multi-host run."""
+    return jax.process_count() == 1
+
+
 def is_main_process() -> bool:
     """True on process 0, the one that writes logs, metrics and plots."""
     return jax.process_index() == 0
