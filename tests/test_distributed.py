@@ -211,8 +211,11 @@ def test_2_processes_x_2_devices_train_like_1_process_and_write_once(runs):
     assert {(r["devices"], r["processes"]) for r in train} == {(4, 2)}
     np.testing.assert_allclose(losses(dirs["m"]), losses(dirs["d1"]), rtol=RTOL)
     np.testing.assert_allclose(val_mae(dirs["m"]), val_mae(dirs["d1"]), rtol=RTOL)
-    # Process 0 alone shows progress and prints.
-    assert "train 4/4" in first["stderr"] and "train 4/4" not in second["stderr"]
+    # Process 0 alone shows progress (its first update always prints) and says that the
+    # attribution is left to a single-process evaluate.py.
+    assert "train 1/4" in first["stderr"] and "train " not in second["stderr"]
+    assert "attribution skipped" in first["stderr"]
+    assert "attribution" not in second["stderr"]
     with checkpoint.Checkpoints(dirs["m"]) as checkpoints:
         meta = checkpoints.meta("latest")
     assert (meta["device_count"], meta["process_count"]) == (4, 2)
