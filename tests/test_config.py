@@ -131,6 +131,7 @@ def test_wrong_types_say_what_was_expected(override, expected):
         (["data.image_size=60"], "multiple of 8"),
         (["data.image_size=8"], "at least 16 .SSIM's 11x11 window"),
         (["model.fusion=attention"], "choose one of"),
+        (["data.action_form=velocity"], r"data.action_form='velocity': choose one of"),
     ],
 )
 def test_invalid_combinations_are_explained(overrides, expected):

@@ -127,6 +127,37 @@ def test_normalisation_uses_train_trials_only(ds, splits, stats):
     assert restored.names == ("x", "y", "z", "rx", "ry", "rz")
 
 
+def test_displacement_actions_are_the_change_since_the_previous_frame_of_the_trial(ds, splits):
+    train = splits["train"]
+    stats = data.action_stats(ds, train, form="displacement")
+    # Train statistics of the per-frame changes, frame 0 counting as no change, by direct loops.
+    changes = []
+    for name in train:
+        actions = ds.trials[name].actions.astype(np.float64)
+        changes.append([0.0] * 6)
+        changes += [[actions[k, a] - actions[k - 1, a] for a in range(6)] for k in range(1, FRAMES)]
+    table = np.array(changes)
+    np.testing.assert_allclose(stats.mean, table.mean(axis=0), rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(stats.std, np.maximum(table.std(axis=0), 1e-3), rtol=1e-4)
+    assert stats.std[0] > 1e-3  # the push moves x or y by more than a millimetre per frame
+    restored = data.ActionStats.from_dict(json.loads(json.dumps(stats.to_dict())))
+    assert restored.form == "displacement"
+    assert data.ActionStats.from_dict({"mean": [0.0], "std": [1.0]}).form == "pose"
+    # A window that starts mid-trial carries the change from the frame before it, not zero.
+    batch = next(iter(make(ds, train, stats, shuffle=True, prefetch=0)))
+    it = make(ds, train, stats, prefetch=0)
+    for b in range(len(batch["trial"])):
+        actions = ds.trials[it.trial_names[batch["trial"][b]]].actions.astype(np.float64)
+        s = int(batch["start"][b])
+        for t in range(SEQ):
+            k = s + t
+            change = actions[k] - actions[k - 1] if k else np.zeros(6)
+            want = (change - stats.mean) / stats.std
+            np.testing.assert_allclose(batch["action"][b, t], want, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="choose one of"):
+        data.action_stats(ds, train, form="velocity")
+
+
 def test_fixed_batch_shapes_and_a_smaller_last_batch_only_on_request(ds, splits, stats):
     it = make(ds, splits["train"], stats, batch_size=7)
     shapes = {tuple(b["vision"].shape) for b in it}

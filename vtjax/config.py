@@ -47,7 +47,9 @@ class DataConfig:
 
     `root` empty means the built-in synthetic dataset, generated once under `synthetic_dir`.
     `occlusion_box` is `(y0, x0, y1, x1)` in fractions of the frame; empty means the per-frame
-    contact box from `state.csv`.
+    contact box from `state.csv`. `action_form` is what the model is fed of the recorded
+    actions: "pose" (the paper's end-effector pose) or "displacement" (its change since the
+    previous frame; docs/model.md says why).
     """
 
     root: str = _marked("", HOST)
@@ -59,6 +61,7 @@ class DataConfig:
     skip_defective: bool = _marked(False, HOST)
     occlude: bool = False
     occlusion_box: tuple[float, ...] = ()
+    action_form: str = _marked("pose", HOST)
     prefetch: int = _marked(2, BOOKKEEPING)
     synthetic_dir: str = _marked("data/synthetic", HOST)
     synthetic_trials: int = _marked(60, HOST)
@@ -212,6 +215,12 @@ def validate(config: Config) -> None:
     _fail(m.width > 0, "model.width must be > 0")
     _fail(m.action_dim >= 1, "model.action_dim must be >= 1")
     _fail(m.action_offset in (0, 1), "model.action_offset must be 0 or 1")
+    from vtjax.data.pipeline import ACTION_FORMS
+
+    _fail(
+        d.action_form in ACTION_FORMS,
+        f"data.action_form={d.action_form!r}: choose one of {ACTION_FORMS}",
+    )
     _fail(m.cbam_reduction >= 1, "model.cbam_reduction must be >= 1")
     _fail(m.layer_norm_epsilon > 0, "model.layer_norm_epsilon must be > 0")
     _fail(

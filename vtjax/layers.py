@@ -113,7 +113,11 @@ conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
 
 def glorot_uniform(key: jax.Array, shape: tuple[int, ...], fan_in: int, fan_out: int) -> jax.Array:
     limit = math.sqrt(6.0 / (fan_in + fan_out))
-    return jax.random.uniform(key, shape, jnp.float32, -limit, limit)
+    # Drawn flat and reshaped: XLA:CPU compiles a multi-dimensional threefry draw in seconds
+    # (4 s for a [5, 5, 3, 8] kernel against 0.4 s flat), which made initialisation the
+    # slowest step of a small run.
+    flat = jax.random.uniform(key, (math.prod(shape),), jnp.float32, -limit, limit)
+    return flat.reshape(shape)
 
 
 def init_conv(

@@ -260,7 +260,12 @@ def setup_data(
             )
     if not splits["train"]:
         raise data.DataError(f"{root}: the train split is empty; check data.split_ratio")
-    stats = stats or data.action_stats(dataset, splits["train"])
+    if stats is not None and stats.form != d.action_form:
+        raise config_lib.ConfigError(
+            f"data.action_form={d.action_form!r}, but this run was trained on "
+            f"{stats.form!r} actions; leave data.action_form at {stats.form!r}"
+        )
+    stats = stats or data.action_stats(dataset, splits["train"], form=d.action_form)
     return RunData(root.resolve(), dataset, {k: list(v) for k, v in splits.items()}, stats)
 
 

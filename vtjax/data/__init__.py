@@ -19,8 +19,10 @@ from .format import (
     validate,
 )
 from .pipeline import (
+    ACTION_FORMS,
     ActionStats,
     WindowIterator,
+    action_features,
     action_stats,
     box_mask,
     denormalize_actions,
@@ -32,6 +34,7 @@ from .pipeline import (
 from .synth import ensure_synthetic, synthesize
 
 __all__ = [
+    "ACTION_FORMS",
     "ActionStats",
     "DataError",
     "Dataset",
@@ -39,6 +42,7 @@ __all__ = [
     "Report",
     "Trial",
     "WindowIterator",
+    "action_features",
     "action_stats",
     "box_mask",
     "denormalize_actions",

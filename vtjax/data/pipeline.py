@@ -60,48 +60,81 @@ def split_trials(ds: Dataset, ratio=PAPER_SPLIT, seed: int = 0) -> dict[str, lis
     return {key: [n for n in members if n in ds.trials] for key, members in splits.items()}
 
 
+ACTION_FORMS = ("pose", "displacement")
+
+
+def action_features(actions: np.ndarray, form: str = "pose") -> np.ndarray:
+    """[T, A] recorded actions of one trial (frame 0 first) -> what the model is fed, [T, A].
+
+    "pose": the recorded values (the end-effector pose, as in the paper). "displacement": the
+    change since the previous frame, a_t - a_{t-1}, with 0 at frame 0; fed at step t with
+    `model.action_offset` = 1 it is the motion over the predicted step (docs/model.md).
+    """
+    if form not in ACTION_FORMS:
+        raise ValueError(f"action form {form!r}: choose one of {ACTION_FORMS}")
+    actions = np.asarray(actions, dtype=np.float64)
+    if form == "pose":
+        return actions
+    return np.concatenate([np.zeros_like(actions[:1]), np.diff(actions, axis=0)])
+
+
 @dataclass(frozen=True)
 class ActionStats:
-    """Per-dimension action mean and std [A] float32, fitted on the train split."""
+    """Per-dimension mean and std [A] float32 of the action features (`form`, see
+    `action_features`), fitted on the train split."""
 
     mean: np.ndarray
     std: np.ndarray
     names: tuple[str, ...] = ()
+    form: str = "pose"
 
     def to_dict(self) -> dict:
         """Plain JSON-able lists, for checkpoints and evaluation."""
-        return {"mean": self.mean.tolist(), "std": self.std.tolist(), "names": list(self.names)}
+        return {
+            "mean": self.mean.tolist(),
+            "std": self.std.tolist(),
+            "names": list(self.names),
+            "form": self.form,
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> ActionStats:
         mean = np.asarray(d["mean"], dtype=np.float32)
         std = np.asarray(d["std"], dtype=np.float32)
-        return cls(mean, std, tuple(d.get("names", ())))
+        # Runs written before action forms existed fed poses.
+        return cls(mean, std, tuple(d.get("names", ())), d.get("form", "pose"))
 
 
-def action_stats(ds: Dataset, names: Sequence[str], min_std: float = 1e-3) -> ActionStats:
-    """Mean and std over every frame of the given (train) trials.
+def action_stats(
+    ds: Dataset, names: Sequence[str], min_std: float = 1e-3, form: str = "pose"
+) -> ActionStats:
+    """Mean and std of the action features over every frame of the given (train) trials.
 
-    A dimension whose std is below min_std (in the action's own units) is nearly constant, e.g. rz
-    in straight pushes, which is pure encoder noise: dividing by its tiny std would blow that noise
-    up to unit variance, so such a std is raised to min_std.
+    A dimension whose std is below min_std (in the action's own units, per frame for
+    displacements) is nearly constant, e.g. rz in straight pushes, which is pure encoder noise:
+    dividing by its tiny std would blow that noise up to unit variance, so such a std is raised
+    to min_std.
     """
     if not names:
         raise ValueError("action_stats needs at least one trial (the train split is empty)")
-    actions = np.concatenate([ds.trials[n].actions for n in names]).astype(np.float64)
+    actions = np.concatenate([action_features(ds.trials[n].actions, form) for n in names])
     std = np.maximum(actions.std(axis=0), min_std)
     return ActionStats(
-        actions.mean(axis=0).astype(np.float32), std.astype(np.float32), tuple(ds.action_names)
+        actions.mean(axis=0).astype(np.float32),
+        std.astype(np.float32),
+        tuple(ds.action_names),
+        form,
     )
 
 
 def normalize_actions(actions: np.ndarray, stats: ActionStats) -> np.ndarray:
-    """[..., A] raw actions -> z-scored float32 with the train statistics."""
-    return ((actions - stats.mean) / stats.std).astype(np.float32)
+    """[T, A] raw actions of one trial from its frame 0 -> z-scored float32 features (of
+    `stats.form`) with the train statistics."""
+    return ((action_features(actions, stats.form) - stats.mean) / stats.std).astype(np.float32)
 
 
 def denormalize_actions(actions: np.ndarray, stats: ActionStats) -> np.ndarray:
-    """Inverse of :func:`normalize_actions`."""
+    """Inverse of :func:`normalize_actions` up to the features: poses, or displacements."""
     return (actions * stats.std + stats.mean).astype(np.float32)
 
 
