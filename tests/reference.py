@@ -73,7 +73,7 @@ def conv_lstm(params, x, c, h, eps):
     return out, c_new, h_new
 
 
-def cbam(params, x):
+def cbam(params, x, return_gates=False):
     x = np.asarray(x, np.float64)
 
     def mlp(v):
@@ -86,6 +86,8 @@ def cbam(params, x):
     x = x * channel_gate[:, None, None, :]
     descriptors = np.stack([x.mean(-1), x.max(-1)], -1)
     spatial = conv_same(descriptors, params["spatial"]["kernel"], 1, params["spatial"]["bias"])
+    if return_gates:
+        return x * sigmoid(spatial), channel_gate, sigmoid(spatial)
     return x * sigmoid(spatial)
 
 

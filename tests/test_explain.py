@@ -3,12 +3,13 @@ the masks sum to one per pixel, and `evaluate.py --explain` writes them for a ti
 
 import pathlib
 import re
+import shutil
 
 import cv2
 import jax
 import numpy as np
 import pytest
-from _run_helpers import ROOT, load_cli, overrides
+from _run_helpers import load_cli
 
 from vtjax import config, data, explain, model
 from vtjax import run as run_lib
@@ -48,19 +49,18 @@ def rolled_out(params, cfg, batch):
         "truth": batch["vision"][0],
         "prediction": predictions,
         "inputs": inputs,
-        "masks": np.asarray(aux["masks"][0]),
-        "kernels": np.asarray(aux["kernels"][0]),
+        **{key: np.asarray(aux[key][0]) for key in ("masks", "kernels", *explain.ATTENTION_KEYS)},
     }
 
 
-def cell(picture, row, column):
-    y, x = explain.cell_origin(row, column, TILE)
-    return picture[y : y + TILE, x : x + TILE]
+def cell(picture, row, column, tile=TILE):
+    y, x = explain.cell_origin(row, column, tile)
+    return picture[y : y + tile, x : x + tile]
 
 
-def pixel_values(tile):
+def pixel_values(tile, scale=SCALE):
     """The frame-resolution grey values of an enlarged grey tile: the centre of each block."""
-    return tile[SCALE // 2 :: SCALE, SCALE // 2 :: SCALE, 0].astype(np.float64) / 255
+    return tile[scale // 2 :: scale, scale // 2 :: scale, 0].astype(np.float64) / 255
 
 
 def kernel_values(tile, vmax):
@@ -153,7 +153,7 @@ def test_pictures_are_written_and_read_back(sample, tmp_path):
     assert path.name == "sample0_trial_003_5.png"
     read = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
     np.testing.assert_array_equal(read, explain.sample_picture(sample))
-    rows = FIRST_KERNEL_ROW + KERNELS
+    rows = FIRST_KERNEL_ROW + KERNELS + 2  # and the two CBAM rows
     assert read.shape == (
         explain.HEADER + rows * (TILE + explain.GAP),
         explain.LABEL_WIDTH + 4 * (TILE + explain.GAP),
@@ -162,19 +162,12 @@ def test_pictures_are_written_and_read_back(sample, tmp_path):
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory) -> pathlib.Path:
-    synthetic = tmp_path_factory.getbasetemp() / "synthetic"
+def trained(tiny_run, tmp_path_factory) -> pathlib.Path:
+    """A copy of the shared tiny run (32 px, 10 kernels) without its evaluation folder."""
     run = tmp_path_factory.mktemp("explain") / "run"
-    settings = overrides(
-        synthetic,
-        data__image_size=SIZE,
-        model__num_kernels=KERNELS,
-        train__steps=4,
-        train__eval_every=2,
-        train__checkpoint_every=2,
+    shutil.copytree(
+        tiny_run, run, ignore=lambda folder, names: ["eval"] if folder == str(tiny_run) else []
     )
-    args = ["--config", str(ROOT / "configs" / "quickstart"), "--workdir", str(run), "--no-eval"]
-    assert load_cli("train").main([*args, "--set", *settings]) == 0
     return run
 
 
@@ -187,7 +180,11 @@ def test_evaluate_explain_writes_the_models_masks_for_the_shown_windows(trained)
     gifs = sorted(p.name for p in out.glob("sample*.gif"))
     assert [p.stem for p in pictures] == [g.removesuffix(".gif") for g in gifs]  # the same windows
     params, cfg, meta, _ = run_lib.restore_best(trained)
-    dataset = data.load_dataset(meta["data_root"], SIZE)
+    size, kernels = cfg.data.image_size, cfg.model.num_kernels
+    scale = explain.tile_scale(size)
+    tile = size * scale
+    first_attention_row = FIRST_MASK_ROW + 2 * kernels + 1  # after the masks and kernels
+    dataset = data.load_dataset(meta["data_root"], size)
     stats = data.ActionStats.from_dict(meta["action_stats"])
     length = cfg.data.seq_len
     for path in pictures:
@@ -197,13 +194,20 @@ def test_evaluate_explain_writes_the_models_masks_for_the_shown_windows(trained)
         batch = {
             "vision": (recorded.vision[window] / 255.0).astype(np.float32)[None],
             "tactile": (recorded.tactile[window] / 255.0).astype(np.float32)[None],
-            "action": data.normalize_actions(recorded.actions[window], stats)[None],
+            "action": data.normalize_actions(recorded.actions, stats)[window][None],
         }
         expected = rolled_out(params, cfg, batch)
         read = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
         for t in range(length - 1):
-            for n in range(KERNELS + 1):
-                drawn = pixel_values(cell(read, FIRST_MASK_ROW + n, t))
+            for n in range(kernels + 1):
+                drawn = pixel_values(cell(read, FIRST_MASK_ROW + n, t, tile), scale)
                 np.testing.assert_allclose(
                     drawn, expected["masks"][t, ..., n], atol=0.5 / 255 + 1e-5
                 )
+            # The CBAM fusion's spatial gate, overlaid on the frame the model was fed.
+            overlay = explain.attention_overlay(
+                expected["inputs"][t], expected["spatial_attention"][t, ..., 0], scale
+            )
+            drawn = cell(read, first_attention_row, t, tile).astype(np.float64)
+            np.testing.assert_allclose(drawn, overlay, atol=2)
+        assert read.shape[0] == explain.HEADER + (first_attention_row + 2) * (tile + explain.GAP)

@@ -191,6 +191,12 @@ def test_cbam_matches_numpy_equations():
     params["spatial"]["bias"] = rand(1)
     x = rand(2, 6, 7, 32)
     np.testing.assert_allclose(layers.cbam(params, x), reference.cbam(params, x), atol=1e-5)
+    out, gates = layers.cbam(params, x, return_gates=True)
+    want, channel, spatial = reference.cbam(params, x, return_gates=True)
+    np.testing.assert_allclose(out, want, atol=1e-5)
+    np.testing.assert_allclose(gates["channel_attention"], channel, atol=1e-6)
+    assert gates["spatial_attention"].shape == (2, 6, 7, 1)
+    np.testing.assert_allclose(gates["spatial_attention"], spatial, atol=1e-6)
 
 
 def test_cbam_hidden_width_is_at_least_one():

@@ -278,20 +278,23 @@ def init_cbam(key: jax.Array, channels: int, reduction: int = 16, spatial_kernel
     }
 
 
-def cbam(params: dict, x: jax.Array, dtype=jnp.float32) -> jax.Array:
+def cbam(params: dict, x: jax.Array, dtype=jnp.float32, return_gates: bool = False):
     """Convolutional block attention (Woo et al. 2018) on `[B, H, W, C]`, BN-free.
 
     Channel gate Mc = sigmoid(MLP(avgpool x) + MLP(maxpool x)); x' = Mc * x. Spatial gate
     Ms = sigmoid(conv7x7([mean_c x', max_c x']) + b); out = Ms * x'. BN-free so training and
     evaluation compute the same function; the spatial conv is an einsum over shifted windows.
     The MLP and the spatial einsum compute in `dtype`; pooling and gates stay float32.
+    With `return_gates`, returns `(out, {"channel_attention": Mc [B, C],
+    "spatial_attention": Ms [B, H, W, 1]})`, what `vtjax.explain` draws.
     """
     w1, b1 = params["channel_mlp1"]["kernel"], params["channel_mlp1"]["bias"]
     w2, b2 = params["channel_mlp2"]["kernel"], params["channel_mlp2"]["bias"]
     pooled = jnp.stack([jnp.mean(x, axis=(1, 2)), jnp.max(x, axis=(1, 2))])  # [2, B, C]
     hidden = jax.nn.relu(einsum("pbc,ch->pbh", pooled, w1, dtype) + b1)
     logits = einsum("pbh,hc->bc", hidden, w2, dtype) + 2 * b2
-    x = x * jax.nn.sigmoid(logits)[:, None, None, :]
+    channel_gate = jax.nn.sigmoid(logits)
+    x = x * channel_gate[:, None, None, :]
 
     spatial_kernel = params["spatial"]["kernel"]  # [k, k, 2, 1]
     k = spatial_kernel.shape[0]
@@ -299,4 +302,8 @@ def cbam(params: dict, x: jax.Array, dtype=jnp.float32) -> jax.Array:
     windows = shifted_windows(descriptors.astype(dtype), k)  # [B, H, W, k*k, 2]
     weights = spatial_kernel.reshape(k * k, 2)
     gate = einsum("bhwkc,kc->bhw", windows, weights, dtype) + params["spatial"]["bias"][0]
-    return x * jax.nn.sigmoid(gate)[..., None]
+    spatial_gate = jax.nn.sigmoid(gate)[..., None]
+    out = x * spatial_gate
+    if return_gates:
+        return out, {"channel_attention": channel_gate, "spatial_attention": spatial_gate}
+    return out

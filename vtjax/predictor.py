@@ -216,7 +216,9 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
 
     frame `[B, H, W, 3]` (x_t), condition_frame `[B, H, W, 3]` or None, action `[B, A]` or None.
     Returns (prediction x_{t+1} `[B, H, W, 3]`, new state, aux) with aux = {"masks":
-    `[B, H, W, N+1]`, "kernels": `[B, k, k, N]`, "latent": f_c `[B, H/8, W/8, 64w]`}.
+    `[B, H, W, N+1]`, "kernels": `[B, k, k, N]`, "latent": f_c `[B, H/8, W/8, 64w]`}, and with
+    the ConvLSTM + CBAM fusion also CBAM's gates "channel_attention" `[B, 128w]` and
+    "spatial_attention" `[B, H/8, W/8, 1]`.
     """
     model = config.model
     eps = model.layer_norm_epsilon
@@ -242,7 +244,7 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
         fused, new_state["fusion"], _ = _run_stages(
             params["fusion"], _fusion_stages(model), fused, state["fusion"], eps, dtype
         )
-        fused = layers.cbam(params["fusion"]["cbam"], fused, dtype)
+        fused, attention = layers.cbam(params["fusion"]["cbam"], fused, dtype, return_gates=True)
     if model.use_action:
         b, h, w, _ = fused.shape
         tiled = jnp.broadcast_to(action[:, None, None, :], (b, h, w, action.shape[-1]))
@@ -260,4 +262,7 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
     logits = layers.conv(params["mask_decoder"]["logits"], decoded, dtype=dtype)
     masks = jax.nn.softmax(logits, axis=-1)
     prediction = cdna.composite(frame, transformed, masks)
-    return prediction, new_state, {"masks": masks, "kernels": kernels, "latent": latent}
+    aux = {"masks": masks, "kernels": kernels, "latent": latent}
+    if model.fusion == "convlstm_cbam":
+        aux.update(attention)
+    return prediction, new_state, aux
