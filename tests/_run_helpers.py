@@ -44,7 +44,12 @@ def overrides(synthetic_dir: pathlib.Path, **extra) -> list[str]:
         "eval.batch_size": 4,
         "eval.num_samples": 2,
     }
-    values.update({key.replace("__", "."): value for key, value in extra.items()})
+    return set_args(values, **extra)
+
+
+def set_args(values: dict, **extra) -> list[str]:
+    """`--set` strings for `values` (dotted keys) updated by `section__key=value` extras."""
+    values = {**values, **{key.replace("__", "."): value for key, value in extra.items()}}
     return [f"{key}={json.dumps(value)}" for key, value in values.items()]
 
 

@@ -3,6 +3,8 @@ import shutil
 import sys
 import tempfile
 
+import pytest
+
 sys.path.insert(0, os.path.dirname(__file__))
 
 _CACHE_VARS = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
@@ -26,3 +28,18 @@ def pytest_unconfigure(config):
         shutil.rmtree(folder, ignore_errors=True)
         for name in _CACHE_VARS:
             os.environ.pop(name, None)
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """One tiny run trained by train.py (4 steps, validation and checkpoints every 2, then the
+    final test evaluation): the evaluation and explanation tests share it, and its compiled
+    programs. Tests that write into a run copy it first."""
+    from _run_helpers import ROOT, load_cli, overrides
+
+    synthetic = tmp_path_factory.getbasetemp() / "synthetic"
+    run = tmp_path_factory.mktemp("tiny-run") / "run"
+    settings = overrides(synthetic, train__steps=4, train__eval_every=2, train__checkpoint_every=2)
+    args = ["--config", str(ROOT / "configs" / "quickstart"), "--workdir", str(run)]
+    assert load_cli("train").main([*args, "--set", *settings]) == 0
+    return run

@@ -1,6 +1,7 @@
 """Window pipeline: splits, windows, normalisation, batches, iterator state, occlusion."""
 
 import json
+import pathlib
 
 import numpy as np
 import pytest
@@ -253,3 +254,17 @@ def test_occlusion_from_state_follows_the_contact_box(ds, splits, stats):
             expected[np.ix_(rows, cols)] = 1
             np.testing.assert_array_equal(batch["occlusion_mask"][b, t, ..., 0], expected)
     assert batch["occlusion_mask"].mean() > 0.01
+
+
+def test_a_run_fed_poses_refuses_to_resume_on_displacements(ds, splits, stats):
+    from vtjax import config as config_lib
+    from vtjax import run as run_lib
+
+    quickstart = pathlib.Path(__file__).resolve().parent.parent / "configs" / "quickstart.json"
+    settings = [f"data.root={json.dumps(str(ds.root))}", f"data.image_size={SIZE}"]
+    settings.append(f"data.seq_len={SEQ}")
+    config = config_lib.load(quickstart, [*settings, "data.action_form=displacement"])
+    with pytest.raises(config_lib.ConfigError, match="trained on 'pose' actions"):
+        run_lib.setup_data(config, ds.root, splits, stats)
+    fitted = run_lib.setup_data(config, ds.root)
+    assert fitted.stats.form == "displacement"

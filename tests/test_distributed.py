@@ -22,6 +22,7 @@ import sys
 import jax
 import numpy as np
 import pytest
+from _run_helpers import rows, set_args
 
 from vtjax import checkpoint, data, distributed
 from vtjax.config import ConfigError
@@ -64,8 +65,7 @@ def overrides(dataset: pathlib.Path, **extra) -> list[str]:
         "eval.batch_size": 3,
         "eval.num_samples": 1,
     }
-    values.update({key.replace("__", "."): value for key, value in extra.items()})
-    return [f"{key}={json.dumps(value)}" for key, value in values.items()]
+    return set_args(values, **extra)
 
 
 def argv(workdir: pathlib.Path, dataset: pathlib.Path, *flags: str, **extra) -> list[str]:
@@ -116,11 +116,6 @@ def copy_until(source: pathlib.Path, target: pathlib.Path, step: int) -> pathlib
             if int(folder.name) > step:
                 shutil.rmtree(folder)
     return target
-
-
-def rows(workdir: pathlib.Path, split: str = "train") -> list[dict]:
-    lines = (workdir / "metrics.jsonl").read_text().splitlines()
-    return [r for r in map(json.loads, lines) if r["split"] == split]
 
 
 def losses(workdir: pathlib.Path) -> list[float]:

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _run_helpers import ROOT, load_cli, overrides
+from _run_helpers import load_cli
 from PIL import Image
 from skimage.metrics import structural_similarity
 
@@ -37,13 +37,8 @@ def skimage_ssim(x, y, full=False):
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory) -> pathlib.Path:
-    synthetic = tmp_path_factory.getbasetemp() / "synthetic"
-    run = tmp_path_factory.mktemp("e2e") / "run"
-    settings = overrides(synthetic, train__steps=4, train__eval_every=2, train__checkpoint_every=2)
-    args = ["--config", str(ROOT / "configs" / "quickstart"), "--workdir", str(run)]
-    assert load_cli("train").main([*args, "--set", *settings]) == 0
-    return run
+def trained(tiny_run) -> pathlib.Path:
+    return tiny_run
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +134,7 @@ def direct_mae(trained, meta: dict, zero_condition: bool = False):
     if zero_condition:
         tactile = np.zeros_like(tactile)
     actions = np.stack(
-        [data.normalize_actions(t.actions[s : s + length], stats) for t, s, _ in windows]
+        [data.normalize_actions(t.actions, stats)[s : s + length] for t, s, _ in windows]
     )
     batch = {"vision": vision, "tactile": tactile.astype(np.float32), "action": actions}
     prediction = np.asarray(model.jit_rollout(params, config, batch, context_frames=1))

@@ -53,15 +53,17 @@ def default_setup():
 
 def test_scanned_rollout_equals_python_loop_outputs_and_gradients(default_setup):
     config, params, _ = default_setup
-    batch = make_batch(2, steps=4)  # three steps: the unrolled oracle's gradient compiles slowly
-    scanned = model.jit_rollout(params, config, batch, context_frames=2)
-    looped = loop_rollout(params, config, batch, 2)
+    # Two steps, one fed the ground truth and one its own prediction: both paths of the scan,
+    # and the fewest the unrolled oracle (whose gradient compiles slowly) needs to show them.
+    batch = make_batch(2, steps=3)
+    scanned = model.jit_rollout(params, config, batch, context_frames=1)
+    looped = jax.jit(loop_rollout, static_argnums=(1, 3))(params, config, batch, 1)
     np.testing.assert_allclose(scanned, looped, atol=1e-5)
 
     def loop_loss(p):
-        return jnp.mean(jnp.square(loop_rollout(p, config, batch, 2) - batch["vision"][:, 1:]))
+        return jnp.mean(jnp.square(loop_rollout(p, config, batch, 1) - batch["vision"][:, 1:]))
 
-    value, grads = model.loss_and_grad(params, config, batch, context_frames=2)
+    value, grads = model.loss_and_grad(params, config, batch, context_frames=1)
     want_value, want_grads = jax.jit(jax.value_and_grad(loop_loss))(params)
     np.testing.assert_allclose(value, want_value, rtol=1e-5)
     flat_got = jax.tree.leaves_with_path(grads)
