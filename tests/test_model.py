@@ -147,6 +147,11 @@ def test_shapes_for_every_ablation(target, condition, use_action, fusion):
     assert aux["masks"].shape == (B, T - 1, SIZE, SIZE, 11)
     assert aux["kernels"].shape == (B, T - 1, 5, 5, 10)
     assert aux["latent"].shape == (B, T - 1, SIZE // 8, SIZE // 8, 8)
+    if fusion == "convlstm_cbam":  # CBAM over the 128w fusion channels
+        assert aux["channel_attention"].shape == (B, T - 1, 16)
+        assert aux["spatial_attention"].shape == (B, T - 1, SIZE // 8, SIZE // 8, 1)
+    else:
+        assert "channel_attention" not in aux and "spatial_attention" not in aux
 
 
 def test_paper_model_parameter_names_and_sizes():
