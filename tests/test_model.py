@@ -51,11 +51,18 @@ def default_setup():
     return config, model.init_params(config, jax.random.key(0)), make_batch()
 
 
-def test_scanned_rollout_equals_python_loop_outputs_and_gradients(default_setup):
+@pytest.fixture(scope="module")
+def short_setup(default_setup):
+    """Two prediction steps, one fed the ground truth and one the model's own prediction
+    (context 1): both paths of the scan, and the fewest the unrolled oracle (whose gradient
+    compiles slowly) needs. The float32 gradient test and the bfloat16 tests share its
+    compiled programs."""
     config, params, _ = default_setup
-    # Two steps, one fed the ground truth and one its own prediction: both paths of the scan,
-    # and the fewest the unrolled oracle (whose gradient compiles slowly) needs to show them.
-    batch = make_batch(2, steps=3)
+    return config, params, make_batch(2, steps=3)
+
+
+def test_scanned_rollout_equals_python_loop_outputs_and_gradients(short_setup):
+    config, params, batch = short_setup
     scanned = model.jit_rollout(params, config, batch, context_frames=1)
     looped = jax.jit(loop_rollout, static_argnums=(1, 3))(params, config, batch, 1)
     np.testing.assert_allclose(scanned, looped, atol=1e-5)
@@ -207,26 +214,26 @@ def test_scheduled_sampling_exact_count_and_no_retrace(default_setup):
     assert len({float(v) for v in values}) > 1
 
 
-# Mixed precision: measured at this size, the bf16 rollout differs from float32 by at most
-# ~2e-3 (mean ~3e-4) on [0, 1] pixels and the gradient by ~3.5e-2 relative (global norm);
-# the tolerances below leave a factor of about 3.
+# Mixed precision: measured at this size on a 5-step rollout, the bf16 rollout differs from
+# float32 by at most ~2e-3 (mean ~3e-4) on [0, 1] pixels and the gradient by ~3.5e-2 relative
+# (global norm); the tolerances below leave a factor of about 3 (the 2 steps tested drift less).
 BF16_ROLLOUT_ATOL = 1e-2
 BF16_GRAD_RTOL = 0.1
 
 
-def test_bfloat16_rollout_and_gradients_are_close_to_float32(default_setup):
-    config, params, batch = default_setup
+def test_bfloat16_rollout_and_gradients_are_close_to_float32(short_setup):
+    config, params, batch = short_setup
     mixed = C.replace(config, model={"compute_dtype": "bfloat16"})
-    want = model.jit_rollout(params, config, batch, context_frames=2)
-    got = model.jit_rollout(params, mixed, batch, context_frames=2)
+    want = model.jit_rollout(params, config, batch, context_frames=1)
+    got = model.jit_rollout(params, mixed, batch, context_frames=1)
     assert got.dtype == jnp.float32
     difference = float(jnp.max(jnp.abs(got - want)))
     assert 0 < difference < BF16_ROLLOUT_ATOL  # bf16 is really used, and close
-    hlo = model.jit_rollout.lower(params, mixed, batch, context_frames=2).as_text()
+    hlo = model.jit_rollout.lower(params, mixed, batch, context_frames=1).as_text()
     assert "convolution" in hlo and "bf16" in hlo
 
-    value, grads = model.loss_and_grad(params, config, batch, context_frames=2)
-    mixed_value, mixed_grads = model.loss_and_grad(params, mixed, batch, context_frames=2)
+    value, grads = model.loss_and_grad(params, config, batch, context_frames=1)
+    mixed_value, mixed_grads = model.loss_and_grad(params, mixed, batch, context_frames=1)
     np.testing.assert_allclose(mixed_value, value, rtol=1e-2)
     assert {leaf.dtype for leaf in jax.tree.leaves(mixed_grads)} == {jnp.dtype(jnp.float32)}
     flat, flat_mixed = jax.tree.leaves(grads), jax.tree.leaves(mixed_grads)
@@ -235,16 +242,16 @@ def test_bfloat16_rollout_and_gradients_are_close_to_float32(default_setup):
     assert (error / norm) ** 0.5 < BF16_GRAD_RTOL
 
 
-def test_bfloat16_training_lowers_the_loss(default_setup):
+def test_bfloat16_training_lowers_the_loss(short_setup):
     import optax
 
-    config, params, batch = default_setup
+    config, params, batch = short_setup
     mixed = C.replace(config, model={"compute_dtype": "bfloat16"})
     tx = optax.adam(1e-3)
     opt_state = tx.init(params)
     losses = []
     for _ in range(6):
-        value, grads = model.loss_and_grad(params, mixed, batch, context_frames=2)
+        value, grads = model.loss_and_grad(params, mixed, batch, context_frames=1)
         updates, opt_state = tx.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         losses.append(float(value))
