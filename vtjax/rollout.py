@@ -75,7 +75,8 @@ def rollout(
     t + `model.action_offset`. With `return_aux`, also returns per-step "masks"
     `[B, T-1, H, W, N+1]`, "kernels" `[B, T-1, k, k, N]` and the fused "latent" f_c
     `[B, T-1, H/8, W/8, C]` (with CBAM fusion also its "channel_attention" and
-    "spatial_attention" gates, `vtjax.predictor.step`). `model.unroll` unrolls the loop (same numbers, longer compile).
+    "spatial_attention" gates, `vtjax.predictor.step`). `model.unroll` unrolls the loop (same
+    numbers, longer compile).
     """
     model = config.model
     frames, condition = model_inputs(config, batch)
