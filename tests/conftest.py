@@ -30,6 +30,18 @@ def pytest_unconfigure(config):
             os.environ.pop(name, None)
 
 
+def pytest_collection_modifyitems(config, items):
+    """Groups for pytest-xdist's `--dist loadgroup` (the default options in pyproject.toml):
+    a test file runs in one worker, so its module fixtures are built once, and the files that
+    use the session's `tiny_run` run in one worker, so it is trained once. The suite is
+    compile-bound and XLA compiles on one thread, so two workers on two cores take about half
+    the time of one."""
+    shares_tiny_run = {item.module.__name__ for item in items if "tiny_run" in item.fixturenames}
+    for item in items:
+        name = item.module.__name__
+        item.add_marker(pytest.mark.xdist_group("tiny_run" if name in shares_tiny_run else name))
+
+
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
     """One tiny run trained by train.py (4 steps, validation and checkpoints every 2, then the
