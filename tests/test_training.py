@@ -161,7 +161,7 @@ def test_a_workdir_with_another_config_is_refused_and_nothing_is_deleted(tmp_pat
     with pytest.raises(run_lib.RunDirError) as err:
         run_lib.check_workdir(run, changed)
     message = str(err.value)
-    assert "train.learning_rate: 0.001 -> 0.01" in message
+    assert "train.learning_rate: 0.002 -> 0.01" in message
     assert 'model.fusion: "convlstm_cbam" -> "conv"' in message and "--overwrite" in message
     assert (run / "metrics.jsonl").exists()
     run_lib.archive_used(run)
