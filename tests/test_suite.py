@@ -108,3 +108,13 @@ def test_suite_files_and_options_are_checked(tmp_path):
         suite.record_settings(tmp_path, {**settings, "set": ["train.steps=9"]})
     grown = suite.record_settings(tmp_path, {**settings, "seeds": [5]})
     assert grown["seeds"] == [0, 1, 5]
+    # Reworded texts are the same suite (and recorded); another config list is not.
+    reworded = json.loads(json.dumps(settings["suite"]))
+    reworded["description"] = "reworded"
+    reworded["groups"]["tiny"]["title"] = "Tiny, reworded"
+    kept = suite.record_settings(tmp_path, {**settings, "suite": reworded})
+    assert kept["suite"]["groups"]["tiny"]["title"] == "Tiny, reworded"
+    assert kept["seeds"] == [0, 1, 5]
+    reworded["groups"]["tiny"]["configs"] = ["vision_action"]
+    with pytest.raises(suite.SuiteError, match="another suite"):
+        suite.record_settings(tmp_path, {**settings, "suite": reworded})

@@ -208,14 +208,29 @@ def settings_for(suite_name, *, scale, seeds, only, overrides) -> dict:
     }
 
 
+PROSE_KEYS = {"description", "note", "title", "claim", "summary"}
+
+
+def _without_prose(value):
+    """A suite (or any JSON value) without the texts that only explain it (its description,
+    the scales' notes, the groups' titles, the findings' claims and summaries): what its runs
+    and verdicts depend on."""
+    if isinstance(value, dict):
+        return {k: _without_prose(v) for k, v in value.items() if k not in PROSE_KEYS}
+    if isinstance(value, list):
+        return [_without_prose(v) for v in value]
+    return value
+
+
 def record_settings(out: pathlib.Path, settings: dict) -> dict:
     """Writes OUT/suite.json, or checks that a rerun asks for the same suite, scale and
-    overrides. Seeds and groups may grow: the recorded ones become the union (no --only = all)."""
+    overrides. Seeds and groups may grow: the recorded ones become the union (no --only = all).
+    A suite whose texts alone changed is the same suite; the new texts are recorded."""
     path = out / "suite.json"
     if path.exists():
         saved = json.loads(path.read_text())
         for key in ("suite", "scale", "set"):
-            if saved[key] != settings[key]:
+            if _without_prose(saved[key]) != _without_prose(settings[key]):
                 raise SuiteError(
                     f"{out} holds a suite run with another {key} ({path}); use another --out, "
                     "or rerun with the recorded settings"
@@ -225,7 +240,7 @@ def record_settings(out: pathlib.Path, settings: dict) -> dict:
             only = saved["only"] + [g for g in settings["only"] if g not in saved["only"]]
         else:
             only = []
-        settings = {**saved, "seeds": seeds, "only": only}
+        settings = {**saved, "suite": settings["suite"], "seeds": seeds, "only": only}
     out.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(settings, indent=1))
