@@ -34,8 +34,8 @@ def pytest_collection_modifyitems(config, items):
     """Groups for pytest-xdist's `--dist loadgroup` (the default options in pyproject.toml):
     a test file runs in one worker, so its module fixtures are built once, and the files that
     use the session's `tiny_run` run in one worker, so it is trained once. The suite is
-    compile-bound and XLA compiles on one thread, so two workers on two cores take about half
-    the time of one."""
+    compile-bound and XLA compiles a program on one thread, so two workers on two cores compile
+    two at a time (measured on a loaded 2-core machine: 26 minutes against 36 in one process)."""
     shares_tiny_run = {item.module.__name__ for item in items if "tiny_run" in item.fixturenames}
     for item in items:
         name = item.module.__name__
