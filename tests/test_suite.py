@@ -118,3 +118,10 @@ def test_suite_files_and_options_are_checked(tmp_path):
     reworded["groups"]["tiny"]["configs"] = ["vision_action"]
     with pytest.raises(suite.SuiteError, match="another suite"):
         suite.record_settings(tmp_path, {**settings, "suite": reworded})
+    # A scale (or group) may be named like a text field: it still counts.
+    named = json.loads(json.dumps(settings["suite"]))
+    named["scales"]["note"] = {"configs": "..", "set": ["train.steps=2"]}
+    suite.record_settings(tmp_path / "named", {**settings, "suite": named})
+    named["scales"]["note"]["set"] = ["train.steps=3"]
+    with pytest.raises(suite.SuiteError, match="another suite"):
+        suite.record_settings(tmp_path / "named", {**settings, "suite": named})

@@ -208,18 +208,20 @@ def settings_for(suite_name, *, scale, seeds, only, overrides) -> dict:
     }
 
 
-PROSE_KEYS = {"description", "note", "title", "claim", "summary"}
+def _without_prose(suite: dict) -> dict:
+    """A suite without the texts that only explain it (its description, the scales' notes, the
+    groups' titles, the findings' claims and summaries): what its runs and verdicts depend on.
+    Texts are dropped only where they sit, so a group or scale may be called anything."""
 
+    def drop(entry: dict, keys: set[str]) -> dict:
+        return {k: v for k, v in entry.items() if k not in keys}
 
-def _without_prose(value):
-    """A suite (or any JSON value) without the texts that only explain it (its description,
-    the scales' notes, the groups' titles, the findings' claims and summaries): what its runs
-    and verdicts depend on."""
-    if isinstance(value, dict):
-        return {k: _without_prose(v) for k, v in value.items() if k not in PROSE_KEYS}
-    if isinstance(value, list):
-        return [_without_prose(v) for v in value]
-    return value
+    return {
+        **drop(suite, {"description"}),
+        "scales": {name: drop(spec, {"note"}) for name, spec in suite["scales"].items()},
+        "groups": {name: drop(group, {"title"}) for name, group in suite["groups"].items()},
+        "findings": [drop(f, {"claim", "summary"}) for f in suite.get("findings", [])],
+    }
 
 
 def record_settings(out: pathlib.Path, settings: dict) -> dict:
@@ -229,8 +231,13 @@ def record_settings(out: pathlib.Path, settings: dict) -> dict:
     path = out / "suite.json"
     if path.exists():
         saved = json.loads(path.read_text())
-        for key in ("suite", "scale", "set"):
-            if _without_prose(saved[key]) != _without_prose(settings[key]):
+        same = {
+            "suite": _without_prose(saved["suite"]) == _without_prose(settings["suite"]),
+            "scale": saved["scale"] == settings["scale"],
+            "set": saved["set"] == settings["set"],
+        }
+        for key, equal in same.items():
+            if not equal:
                 raise SuiteError(
                     f"{out} holds a suite run with another {key} ({path}); use another --out, "
                     "or rerun with the recorded settings"
