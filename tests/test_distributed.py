@@ -1,5 +1,5 @@
 """Data-parallel and multi-host training through train.py: the same losses and validation
-scores on 1, 2 and 4 virtual CPU devices and on 2 processes x 2 devices, one metrics.jsonl and
+scores on 1 and 4 virtual CPU devices and on 2 processes x 2 devices, one metrics.jsonl and
 one evaluation report for a multi-host run, checkpoints that resume on another device count,
 per-process data shards, and the errors for impossible device and batch settings.
 
@@ -137,13 +137,14 @@ def dataset(tmp_path_factory) -> pathlib.Path:
 
 @pytest.fixture(scope="module")
 def runs(dataset, tmp_path_factory) -> dict:
-    """At the same time: one process of 4 devices training on 4, 2 and 1 of them and refusing
-    a batch of 6; 2 processes x 2 devices training (flags) and evaluating; 2 processes x 2
-    devices refusing a batch of 6 (VTJAX_* variables). Then one process of 1 device resuming
-    a copy of the 4-device run and of the 2-process run from step 2."""
+    """At the same time: one process of 4 devices training on 4 and 1 of them and refusing a
+    batch of 6; 2 processes x 2 devices training (flags) and evaluating (the two devices per
+    process cover the 2-device mesh); 2 processes x 2 devices refusing a batch of 6 (VTJAX_*
+    variables). Then one process of 1 device resuming a copy of the 4-device run and of the
+    2-process run from step 2."""
     tmp = tmp_path_factory.mktemp("runs")
-    dirs = {name: tmp / name for name in ("d4", "d2", "d1", "m", "refused", "refused_m")}
-    single = [argv(dirs[f"d{n}"], dataset, "--no-eval", train__devices=n) for n in (4, 2, 1)] + [
+    dirs = {name: tmp / name for name in ("d4", "d1", "m", "refused", "refused_m")}
+    single = [argv(dirs[f"d{n}"], dataset, "--no-eval", train__devices=n) for n in (4, 1)] + [
         argv(dirs["refused"], dataset, "--no-eval", train__batch_size=6)
     ]
     processes = {"devices": launch(single, tmp, "devices", 4)}
@@ -166,24 +167,22 @@ def runs(dataset, tmp_path_factory) -> dict:
     return {"results": results, "dirs": {**dirs, **resumed}}
 
 
-def test_same_losses_and_validation_on_1_2_and_4_devices(runs):
+def test_same_losses_and_validation_on_1_and_4_devices(runs):
     dirs, results = runs["dirs"], runs["results"]
-    assert [call["code"] for call in results["devices"][:3]] == [0, 0, 0]
+    assert [call["code"] for call in results["devices"][:2]] == [0, 0]
     assert [r["step"] for r in rows(dirs["d1"])] == list(range(1, STEPS + 1))
     one = losses(dirs["d1"])
     assert len(set(one)) == STEPS
     assert len(val_mae(dirs["d1"])) == 2
-    for name, count in (("d2", 2), ("d4", 4)):
-        np.testing.assert_allclose(losses(dirs[name]), one, rtol=RTOL)
-        np.testing.assert_allclose(val_mae(dirs[name]), val_mae(dirs["d1"]), rtol=RTOL)
-        assert {(r["devices"], r["processes"]) for r in rows(dirs[name])} == {(count, 1)}
-        assert all(
-            r["examples_per_s"] == pytest.approx(4 * r["steps_per_s"]) for r in rows(dirs[name])
-        )
-        assert {r["windows"] for r in rows(dirs[name], "val")} == {3}  # the padding row weighs 0
-        with checkpoint.Checkpoints(dirs[name]) as checkpoints:
-            meta = checkpoints.meta("latest")
-        assert (meta["device_count"], meta["process_count"]) == (count, 1)
+    four = dirs["d4"]
+    np.testing.assert_allclose(losses(four), one, rtol=RTOL)
+    np.testing.assert_allclose(val_mae(four), val_mae(dirs["d1"]), rtol=RTOL)
+    assert {(r["devices"], r["processes"]) for r in rows(four)} == {(4, 1)}
+    assert all(r["examples_per_s"] == pytest.approx(4 * r["steps_per_s"]) for r in rows(four))
+    assert {r["windows"] for r in rows(four, "val")} == {3}  # the padding row weighs 0
+    with checkpoint.Checkpoints(four) as checkpoints:
+        meta = checkpoints.meta("latest")
+    assert (meta["device_count"], meta["process_count"]) == (4, 1)
 
 
 def test_a_4_device_checkpoint_resumes_on_1_device(runs):
@@ -234,7 +233,7 @@ def test_a_collective_checkpoint_resumes_in_1_process(runs):
 
 def test_a_batch_that_does_not_divide_over_the_devices_is_a_clear_error(runs):
     results, dirs = runs["results"], runs["dirs"]
-    single = results["devices"][3]
+    single = results["devices"][2]
     assert single["code"] == 2 and "Traceback" not in single["stderr"]
     assert "train.batch_size=6" in single["stderr"] and "4 devices" in single["stderr"]
     for index in range(2):

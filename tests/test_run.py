@@ -121,9 +121,10 @@ def test_a_failed_first_attempt_without_a_checkpoint_does_not_block_a_changed_re
     assert train(run, synthetic, "--no-eval", train__steps=3) == 1
     assert "No checkpoint had been written yet" in error_of(capsys)
     monkeypatch.undo()
-    assert train(run, synthetic, "--no-eval", train__steps=3, train__learning_rate=5e-4) == 0
+    # A changed seed: the rerun compiles nothing new (no compiled function reads it).
+    assert train(run, synthetic, "--no-eval", train__steps=3, train__seed=1) == 0
     assert steps_of(run) == [1, 2, 3]
-    assert json.loads((run / "config.json").read_text())["train"]["learning_rate"] == 5e-4
+    assert json.loads((run / "config.json").read_text())["train"]["seed"] == 1
 
 
 def test_metrics_rows_after_the_restart_point_move_aside_with_a_half_written_one(tmp_path):
