@@ -140,8 +140,9 @@ def runs(dataset, tmp_path_factory) -> dict:
     """At the same time: one process of 4 devices training on 4 and 1 of them and refusing a
     batch of 6; 2 processes x 2 devices training (flags) and evaluating (the two devices per
     process cover the 2-device mesh); 2 processes x 2 devices refusing a batch of 6 (VTJAX_*
-    variables). Then one process of 1 device resuming a copy of the 4-device run and of the
-    2-process run from step 2."""
+    variables). Then a copy of the 4-device run and of the 2-process run resume from step 2
+    on 1 device, in a process of 4 devices like the first one: JAX's compilation cache keys a
+    program by the process's device count too, so there it reuses the 1-device programs."""
     tmp = tmp_path_factory.mktemp("runs")
     dirs = {name: tmp / name for name in ("d4", "d1", "m", "refused", "refused_m")}
     single = [argv(dirs[f"d{n}"], dataset, "--no-eval", train__devices=n) for n in (4, 1)] + [
@@ -163,7 +164,7 @@ def runs(dataset, tmp_path_factory) -> dict:
     resumed = {"r4": copy_until(dirs["d4"], tmp / "r4", RESUME_AT)}
     resumed["rm"] = copy_until(dirs["m"], tmp / "rm", RESUME_AT)
     calls = [argv(path, dataset, "--no-eval", train__devices=1) for path in resumed.values()]
-    results.update(finish({"resume": launch(calls, tmp, "resume", 1)}, tmp))
+    results.update(finish({"resume": launch(calls, tmp, "resume", 4)}, tmp))
     return {"results": results, "dirs": {**dirs, **resumed}}
 
 
