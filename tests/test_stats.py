@@ -138,6 +138,9 @@ def test_intervals_are_reproducible_and_checked():
 )
 def test_verdict_rules(expect, low, high, margin, want):
     assert stats.verdict(expect, low, high, margin) == want
+    assert stats.verdict(expect, low, high, margin, seeds=2) == want
+    # One seed per config: the interval leaves out the variation between trainings.
+    assert stats.verdict(expect, low, high, margin, seeds=1) == "inconclusive"
 
 
 def test_combined_verdicts():

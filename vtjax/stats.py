@@ -20,6 +20,12 @@ interval [lo, hi] and a margin m >= 0 (a fraction of B's mean score, default 5 %
 - "at_least_as_good": reproduced if lo > -m;  contradicted if hi < -m; else inconclusive.
 - "no_better":        reproduced if hi < m;   contradicted if lo > m;  else inconclusive.
 
+A comparison resting on fewer than `MIN_SEEDS` seeds of either config is inconclusive whatever
+its interval: with one training per config the interval resamples test trials alone, so it
+cannot tell the configs' difference from the difference between two trainings (measured:
+a tactile model that ignores its vision input beat the same model without vision by more than
+its one-seed interval; docs/experiments.md).
+
 A finding of several comparisons is reproduced when all are, contradicted when any is, and
 inconclusive otherwise.
 """
@@ -34,6 +40,7 @@ LEVEL = 0.95
 RESAMPLES = 4000
 RESAMPLE_SEED = 0
 MARGIN = 0.05
+MIN_SEEDS = 2
 EXPECTATIONS = ("better", "at_least_as_good", "no_better")
 VERDICTS = ("reproduced", "contradicted", "inconclusive")
 METHOD = (
@@ -143,8 +150,11 @@ def improvement(
     return Interval(point, low, high, min(a.shape[0], b.shape[0]), a.shape[1])
 
 
-def verdict(expect: str, low: float, high: float, margin: float = 0.0) -> str:
-    """The verdict on an improvement interval [low, high] of A over B (module docstring)."""
+def verdict(
+    expect: str, low: float, high: float, margin: float = 0.0, seeds: int = MIN_SEEDS
+) -> str:
+    """The verdict on an improvement interval [low, high] of A over B, from `seeds` seeds of the
+    config with fewer (module docstring)."""
     rules = {  # expectation -> (reproduced when, contradicted when)
         "better": (low > 0, high < 0),
         "at_least_as_good": (low > -margin, high < -margin),
@@ -153,6 +163,8 @@ def verdict(expect: str, low: float, high: float, margin: float = 0.0) -> str:
     if expect not in rules:
         raise ValueError(f"expect={expect!r}: choose one of {EXPECTATIONS}")
     reproduced, contradicted = rules[expect]
+    if seeds < MIN_SEEDS:
+        return "inconclusive"
     return "reproduced" if reproduced else "contradicted" if contradicted else "inconclusive"
 
 

@@ -436,7 +436,7 @@ def comparison_result(comparison: dict, scores: dict) -> dict:
     higher = metric in HIGHER_IS_BETTER
     gain = stats.improvement(va, vb, higher_is_better=higher)
     margin = comparison.get("margin", stats.MARGIN) * abs(float(vb.mean()))
-    verdict = stats.verdict(comparison["expect"], gain.low, gain.high, margin)
+    verdict = stats.verdict(comparison["expect"], gain.low, gain.high, margin, gain.seeds)
     return {
         **result,
         "improvement": gain.as_dict(),
@@ -624,6 +624,14 @@ def sentence(finding: dict) -> str:
             + " lies on the opposite side of the claim."
         )
     unsure = [c for c in parts if c["verdict"] == "inconclusive"]
+    few = [c for c in unsure if c["improvement"]["seeds"] < stats.MIN_SEEDS]
+    if few:
+        return (
+            f"Fewer than {stats.MIN_SEEDS} seeds per config for "
+            + ", ".join(f"{c['a']} vs {c['b']}" for c in few)
+            + ": an interval from one training per config leaves out the variation between"
+            " trainings, so it cannot be judged yet."
+        )
     return (
         "The interval of "
         + ", ".join(f"{c['a']} vs {c['b']}" for c in unsure)
@@ -633,14 +641,17 @@ def sentence(finding: dict) -> str:
 
 def plot_group(path: pathlib.Path, suite: dict, group: str, scores: dict) -> None:
     """Per-step mean and 95 % band of each config (and copy-last-frame) for MAE and the
-    moving-region MAE (and MAE inside the box when the table has it)."""
+    moving-region MAE (and MAE inside the box when the table has it); no figure while none of
+    the group's runs is finished."""
+    spec = suite["groups"][group]
+    variant = spec.get("eval", ["default"])[-1]
+    if not any(scores.get((name, variant)) for name in spec["configs"]):
+        return
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    spec = suite["groups"][group]
-    variant = spec.get("eval", ["default"])[-1]
     panels = [
         m
         for m in ("mae", "mae_moving", "mae_inside", "ssim")
