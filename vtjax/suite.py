@@ -565,8 +565,9 @@ def findings_markdown(report: dict) -> str:
         "reproduced when the interval lies above 0 and contradicted when below; "
         "`at_least_as_good` is reproduced when the interval lies above -margin and contradicted "
         "when below it; `no_better` is reproduced when it lies below +margin and contradicted "
-        "when above it; margin = 5 % of B's mean. A finding is reproduced when all its "
-        "comparisons are, contradicted when any is.",
+        "when above it; margin = 5 % of B's mean; a comparison with fewer than "
+        f"{stats.MIN_SEEDS} seeds per config is inconclusive whatever its interval. A finding "
+        "is reproduced when all its comparisons are, contradicted when any is.",
         "",
     ]
     protocol = report.get("protocol")
