@@ -1,6 +1,7 @@
 """The suite runner end to end on the tiny CI suite: an uninterrupted run, and one killed inside
 its second run (the first finished) and rerun, give the same report."""
 
+import itertools
 import json
 import os
 import pathlib
@@ -11,6 +12,7 @@ import time
 
 import pytest
 
+from vtjax import config as config_lib
 from vtjax import stats, suite
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -82,15 +84,21 @@ def test_interrupted_and_rerun_suite_gives_the_report_of_an_uninterrupted_one(tm
 def test_suite_files_and_options_are_checked(tmp_path):
     paper, _ = suite.load_suite("paper")
     assert set(paper["groups"]) == {"table1", "table2", "table3", "table4", "occlusion"}
-    assert (
-        len(
-            suite.plan(
-                suite.settings_for("paper", scale="cpu", seeds=[0], only=None, overrides=[]),
-                tmp_path,
-            )
-        )
-        == 18
+    runs = suite.plan(
+        suite.settings_for("paper", scale="cpu", seeds=[0], only=None, overrides=[]), tmp_path
     )
+    assert len(runs) == 18
+    # Two names share a run exactly when their resolved configs are equal (Table 2's 4 context
+    # frames is Table 1's proposed fusion); the shared run is trained once.
+    for a, b in itertools.combinations(runs, 2):
+        same = {**config_lib.to_dict(a.config), "name": ""} == {
+            **config_lib.to_dict(b.config),
+            "name": "",
+        }
+        assert (a.workdir == b.workdir) == same, (a.config_name, b.config_name)
+    by_name = {run.config_name: run for run in runs}
+    assert by_name["context_4"].workdir == by_name["fusion_convlstm_cbam"].workdir
+    assert len(suite.distinct(runs)) == 17
     with pytest.raises(suite.SuiteError, match="the suite's groups"):
         suite.settings_for("ci", scale="cpu", seeds=None, only=["table9"], overrides=[])
     with pytest.raises(suite.SuiteError, match="scales"):

@@ -182,14 +182,30 @@ def plan(settings: dict, out: pathlib.Path) -> list[Run]:
                     evals[name].append(variant)
     runs = []  # seed-major: a suite cut short still has every config at its first seeds
     for seed in settings["seeds"]:
+        workdirs: dict[str, pathlib.Path] = {}
         for name, variants in evals.items():
             try:
                 config = config_lib.load(config_dir / name, [*overrides, f"train.seed={seed}"])
             except config_lib.ConfigError as err:
                 raise SuiteError(f"config {name} at scale {scale}: {err}") from None
-            workdir = out / "runs" / f"{name}-seed{seed}"
+            # Configs that resolve to the same settings (Table 2's 4 context frames is Table 1's
+            # proposed fusion) share one run: it is trained once and scored under each name.
+            identity = json.dumps({**config_lib.to_dict(config), "name": ""}, sort_keys=True)
+            workdir = workdirs.setdefault(identity, out / "runs" / f"{name}-seed{seed}")
             runs.append(Run(name, seed, workdir, config, tuple(variants)))
-    return runs
+    shared: dict[pathlib.Path, list[str]] = {}
+    for run in runs:
+        variants = shared.setdefault(run.workdir, [])
+        variants += [v for v in run.evals if v not in variants]
+    return [dataclasses.replace(run, evals=tuple(shared[run.workdir])) for run in runs]
+
+
+def distinct(runs: list[Run]) -> list[Run]:
+    """The runs to train: one per run directory, the first name that asks for it."""
+    first: dict[pathlib.Path, Run] = {}
+    for run in runs:
+        first.setdefault(run.workdir, run)
+    return list(first.values())
 
 
 def settings_for(suite_name, *, scale, seeds, only, overrides) -> dict:
@@ -299,7 +315,7 @@ def run_suite(suite_name, out, *, scale="cpu", seeds=None, only=None, overrides=
     out = pathlib.Path(out)
     requested = settings_for(suite_name, scale=scale, seeds=seeds, only=only, overrides=overrides)
     settings = record_settings(out, requested)
-    runs = plan({**settings, "seeds": requested["seeds"], "only": requested["only"]}, out)
+    runs = distinct(plan({**settings, "seeds": requested["seeds"], "only": requested["only"]}, out))
     todo = [run for run in runs if not finished(run)]
     print(
         f"suite: {len(runs)} runs, {len(runs) - len(todo)} finished, {len(todo)} to do", flush=True
@@ -477,6 +493,7 @@ def write_report(out: pathlib.Path) -> dict:
     """Rebuilds OUT/report/ (tables.md, tables.json, findings.md, figures) from finished runs."""
     out = pathlib.Path(out)
     settings, runs, scores = collect(out)
+    runs = distinct(runs)
     suite = settings["suite"]
     groups = selected_groups(suite, settings["only"])
     missing = [run.name for run in runs if not finished(run)]

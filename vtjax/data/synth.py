@@ -12,13 +12,12 @@ import math
 import multiprocessing
 import os
 import shutil
-import sys
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from ..progress import Progress
 from . import synth_physics as physics
 from . import synth_tactile as tactile
 from . import synth_vision as vision
@@ -320,18 +319,6 @@ def check_target(out: Path, meta: dict) -> None:
         )
 
 
-def progress_bar(done: int, total: int, start: float) -> None:
-    width = 30
-    filled = int(width * done / total)
-    elapsed = time.monotonic() - start
-    eta = elapsed / done * (total - done) if done else 0.0
-    bar = "#" * filled + "-" * (width - filled)
-    sys.stderr.write(f"\rsynth [{bar}] {done}/{total} trials  {elapsed:5.1f}s  eta {eta:5.1f}s")
-    if done == total:
-        sys.stderr.write("\n")
-    sys.stderr.flush()
-
-
 def synthesize(
     out_dir: str | Path,
     trials: int | None = None,
@@ -372,9 +359,9 @@ def synthesize(
     write_json(out / "splits.json", splits)
     split_of = {n: key for key, members in splits.items() for n in members}
     jobs = [(str(out), name, i, *plan[i], config, split_of[name]) for i, name in enumerate(names)]
-    start = time.monotonic()
-    if progress:
-        progress_bar(0, trials, start)
+    bar = Progress(trials, "synth", unit="trials") if progress else None
+    if bar is not None:
+        bar.update(0)
     if workers <= 1:
         results = map(_render_and_write, jobs)
         pool = None
@@ -384,8 +371,8 @@ def synthesize(
         results = pool.imap_unordered(_render_and_write, jobs)
     try:
         for done, _ in enumerate(results, start=1):
-            if progress:
-                progress_bar(done, trials, start)
+            if bar is not None:
+                bar.update(done, force=done == trials)
     except BaseException:
         if pool is not None:
             pool.terminate()  # e.g. Ctrl-C: do not wait for the queued trials
@@ -394,6 +381,8 @@ def synthesize(
         if pool is not None:
             pool.close()
             pool.join()
+        if bar is not None:
+            bar.close()
     return out
 
 
