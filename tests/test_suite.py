@@ -99,6 +99,13 @@ def test_suite_files_and_options_are_checked(tmp_path):
     by_name = {run.config_name: run for run in runs}
     assert by_name["context_4"].workdir == by_name["fusion_convlstm_cbam"].workdir
     assert len(suite.distinct(runs)) == 17
+    # --only picks runs without renaming them: Table 2 alone still uses Table 1's run.
+    table2 = suite.plan(
+        suite.settings_for("paper", scale="cpu", seeds=[0], only=["table2"], overrides=[]),
+        tmp_path,
+    )
+    assert [run.config_name for run in table2] == [f"context_{k}" for k in range(1, 6)]
+    assert {run.workdir for run in table2} & {by_name["fusion_convlstm_cbam"].workdir}
     with pytest.raises(suite.SuiteError, match="the suite's groups"):
         suite.settings_for("ci", scale="cpu", seeds=None, only=["table9"], overrides=[])
     with pytest.raises(suite.SuiteError, match="scales"):

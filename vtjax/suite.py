@@ -169,35 +169,49 @@ def selected_groups(suite: dict, only: list[str] | None) -> list[str]:
 
 
 def plan(settings: dict, out: pathlib.Path) -> list[Run]:
-    """The runs of the recorded `settings` (see `settings_for`), in suite order."""
+    """The runs of the recorded `settings` (see `settings_for`), in suite order.
+
+    Configs that resolve to the same settings (Table 2's 4 context frames is Table 1's proposed
+    fusion) share one run, named after the first of them in the whole suite: it is trained once,
+    scored with every variant any group asks of it, and reported under each name. Names,
+    variants and sharing are worked out over all groups, so `--only` picks runs without
+    changing them."""
     suite, scale = settings["suite"], settings["scale"]
     spec = suite["scales"][scale]
     config_dir = pathlib.Path(settings["suite_dir"]) / spec["configs"]
     overrides = list(spec.get("set", [])) + list(settings["set"])
     evals: dict[str, list[str]] = {}
-    for group in selected_groups(suite, settings["only"]):
-        for name in suite["groups"][group]["configs"]:
-            for variant in suite["groups"][group].get("eval", ["default"]):
+    for group in suite["groups"].values():
+        for name in group["configs"]:
+            for variant in group.get("eval", ["default"]):
                 if variant not in evals.setdefault(name, []):
                     evals[name].append(variant)
+    selected = {
+        name
+        for group in selected_groups(suite, settings["only"])
+        for name in suite["groups"][group]["configs"]
+    }
     runs = []  # seed-major: a suite cut short still has every config at its first seeds
     for seed in settings["seeds"]:
         workdirs: dict[str, pathlib.Path] = {}
+        shared: dict[pathlib.Path, list[str]] = {}
+        seed_runs = []
         for name, variants in evals.items():
             try:
                 config = config_lib.load(config_dir / name, [*overrides, f"train.seed={seed}"])
             except config_lib.ConfigError as err:
                 raise SuiteError(f"config {name} at scale {scale}: {err}") from None
-            # Configs that resolve to the same settings (Table 2's 4 context frames is Table 1's
-            # proposed fusion) share one run: it is trained once and scored under each name.
             identity = json.dumps({**config_lib.to_dict(config), "name": ""}, sort_keys=True)
             workdir = workdirs.setdefault(identity, out / "runs" / f"{name}-seed{seed}")
-            runs.append(Run(name, seed, workdir, config, tuple(variants)))
-    shared: dict[pathlib.Path, list[str]] = {}
-    for run in runs:
-        variants = shared.setdefault(run.workdir, [])
-        variants += [v for v in run.evals if v not in variants]
-    return [dataclasses.replace(run, evals=tuple(shared[run.workdir])) for run in runs]
+            union = shared.setdefault(workdir, [])
+            union += [v for v in variants if v not in union]
+            seed_runs.append(Run(name, seed, workdir, config, ()))
+        runs += [
+            dataclasses.replace(run, evals=tuple(shared[run.workdir]))
+            for run in seed_runs
+            if run.config_name in selected
+        ]
+    return runs
 
 
 def distinct(runs: list[Run]) -> list[Run]:
