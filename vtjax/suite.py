@@ -588,6 +588,14 @@ def tables_markdown(report: dict) -> str:
     return "\n".join(lines)
 
 
+# How findings.md words each expectation of a comparison (config A ... config B).
+RELATION = {
+    "better": "better than",
+    "at_least_as_good": "at least as good as",
+    "no_better": "no better than",
+}
+
+
 def findings_markdown(report: dict) -> str:
     lines = [f"# Findings (scale {report['scale']}, seeds {report['seeds']})", ""]
     lines += [
@@ -623,9 +631,7 @@ def findings_markdown(report: dict) -> str:
         lines += [f"## ({finding['id']}) {finding['claim']}: **{finding['verdict']}**", ""]
         for c in finding["comparisons"]:
             where = "" if c["eval"] == "default" else f", {c['eval']}"
-            head = (
-                f"- {c['a']} {c['expect'].replace('_', ' ')} than {c['b']} on {c['metric']}{where}"
-            )
+            head = f"- {c['a']} {RELATION[c['expect']]} {c['b']} on {c['metric']}{where}"
             if c["improvement"] is None:
                 lines.append(f"{head}: missing runs")
                 continue
