@@ -112,9 +112,12 @@ def test_ctrl_c_saves_and_the_rerun_continues_identically(
 
     monkeypatch.setattr(data.WindowIterator, "batches", interrupted_during_step_4)
     run = tmp_path / "run"
+    # The caller's handler, restored afterwards (SIG_IGN, not Python's default, in a shell's
+    # background job).
+    before = signal.getsignal(signal.SIGINT)
     stopped = training.train(config(synthetic), run)
     assert (stopped.status, stopped.step) == ("interrupted", 4)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    assert signal.getsignal(signal.SIGINT) is before
     with checkpoint.Checkpoints(run) as checkpoints:
         assert checkpoints.step("latest") == 4
     monkeypatch.undo()
