@@ -136,6 +136,7 @@ def main() -> None:
         if not args.flops or devices != args.devices[0]:
             command.append("--no-flops")
         env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_NUM_CPU_DEVICES": str(devices)}
+        env["JAX_ENABLE_COMPILATION_CACHE"] = "false"  # compile times are real compilations
         with subprocess.Popen(command, env=env, stdout=subprocess.PIPE, text=True) as process:
             for line in process.stdout:
                 if line.startswith("ROW "):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -138,7 +139,9 @@ def main() -> None:
     for size in args.sizes:
         command = [sys.executable, __file__, "--case", str(size), "--width", str(args.width)]
         command += ["--repeats", str(args.repeats)]
-        out = subprocess.run(command, check=True, capture_output=True, text=True)
+        # No persistent compilation cache: the compile times are real compilations.
+        env = {**os.environ, "JAX_ENABLE_COMPILATION_CACHE": "false"}
+        out = subprocess.run(command, check=True, capture_output=True, text=True, env=env)
         results[str(size)] = json.loads(out.stdout.strip().splitlines()[-1])
         r = results[str(size)]
         print(

@@ -21,6 +21,10 @@ says which. The bf16 row sets JAX `model.compute_dtype=bfloat16` against PyTorch
 Every variant is compiled/warmed once, then the variants run interleaved, one call each per
 round, for `--repeats` rounds; times are medians. A PyTorch variant more than 1.5x slower than
 the fastest of its precision in the first round is not run again (it cannot be the fastest).
+The JAX train step is compiled twice, with an empty persistent compilation cache of the
+process's own: `jax_compile_s` is tracing plus the real compilation, `jax_cached_compile_s`
+tracing afresh plus the load from the cache, what a later run with the same config pays instead
+(`vtjax.compiler.cache_dir`).
 GFLOP/s use XLA's cost analysis of one predictor step's forward and backward times the 14 steps
 (the loss and Adam are negligible); the float32 matmul peak is measured in the same process
 before and after (the larger counts).
@@ -151,13 +155,20 @@ def jax_step(config, params, batch):
     start = time.perf_counter()
     compiled = step.lower(state, batch).compile()
     compile_s = time.perf_counter() - start
+    # The same program again, traced afresh (jax.clear_caches) and loaded from the persistent
+    # compilation cache, as in a later run with the same config (main() gives this process an
+    # empty cache of its own).
+    jax.clear_caches()
+    start = time.perf_counter()
+    step.lower(state, batch).compile()
+    cached_s = time.perf_counter() - start
     holder = {"state": state}
 
     def run():
         holder["state"], out = compiled(holder["state"], batch)
         jax.block_until_ready(out)
 
-    return run, compile_s
+    return run, {"compile_s": compile_s, "cached_s": cached_s}
 
 
 def torch_batch(batch: dict, channels_last: bool) -> dict[str, torch.Tensor]:
@@ -274,7 +285,7 @@ def run_case(name: str, args) -> dict:
 
     jax_f32, compile_s = jax_step(config, params, batch)
     fns = {"jax": jax_f32}
-    compile_bf16_s = None
+    compile_bf16_s = {"compile_s": None}
     if args.bf16:
         mixed = config_lib.replace(config, model={"compute_dtype": "bfloat16"})
         fns["jax_bf16"], compile_bf16_s = jax_step(mixed, params, batch)
@@ -310,7 +321,8 @@ def run_case(name: str, args) -> dict:
         "torch_layout": layout,
         "torch_threads": threads,
         "torch_variants_s": {v.removeprefix("torch/"): median[v] for v in families["torch"]},
-        "jax_compile_s": compile_s,
+        "jax_compile_s": compile_s["compile_s"],
+        "jax_cached_compile_s": compile_s["cached_s"],
         "gflop_per_step": gflop,
         "jax_gflops": gflop / median["jax"],
         "torch_gflops": gflop / torch_s,
@@ -333,11 +345,13 @@ def run_case(name: str, args) -> dict:
             },
             "jax_vs_jax_f32": median["jax_bf16"] / median["jax"],
             "torch_vs_torch_f32": torch16_s / torch_s,
-            "jax_compile_s": compile_bf16_s,
+            "jax_compile_s": compile_bf16_s["compile_s"],
         }
     if args.compile_seq_lens:
         row["jax_compile_s_by_seq_len"] = {
-            str(t): jax_step(case_config(name, t), params, make_batch(case_config(name, t)))[1]
+            str(t): jax_step(case_config(name, t), params, make_batch(case_config(name, t)))[1][
+                "compile_s"
+            ]
             for t in args.compile_seq_lens
         }
     if args.profile == "always" or (args.profile == "auto" and row["ratio"] > GOAL):
@@ -365,7 +379,8 @@ def print_row(name: str, row: dict) -> None:
         f"  PyTorch variants: {_variants(row['torch_variants_s'])}\n"
         f"  {row['gflop_per_step']:.1f} GFLOP/step: JAX {row['jax_gflops']:.1f}, PyTorch "
         f"{row['torch_gflops']:.1f} GFLOP/s; matmul peak {row['matmul_peak_gflops']:.0f} GFLOP/s\n"
-        f"  JAX compile {row['jax_compile_s']:.1f} s; load average "
+        f"  JAX compile {row['jax_compile_s']:.1f} s (from the compilation cache "
+        f"{row['jax_cached_compile_s']:.1f} s); load average "
         f"{row['load_average'][0]:.1f} -> {row['load_average'][1]:.1f}"
         + ("" if row["cpu_steal"] is None else f"; CPU steal {100 * row['cpu_steal']:.0f} %")
     )
@@ -426,7 +441,11 @@ def main(argv: list[str] | None = None) -> int:
         f"jax {jax.__version__} ({jax.devices()[0].platform}), torch {torch.__version__} "
         f"(threads: {args.torch_threads}), compiler options {compiler.describe()}"
     )
-    results = {name: run_case(name, args) for name in args.cases}
+    with tempfile.TemporaryDirectory(prefix="vs-torch-xla-cache-") as cache:
+        # An empty cache of this process's own: the first compile of each program is a real
+        # compilation, the second a load (what a later run with the same config does).
+        jax.config.update("jax_compilation_cache_dir", cache)
+        results = {name: run_case(name, args) for name in args.cases}
     if args.json:
         path = pathlib.Path(args.json)
         # Cases measured by earlier runs stay; the cases run now replace theirs.

@@ -5,10 +5,16 @@ Use `compiler.jit(fn, ...)` instead of `jax.jit(fn, ...)` for such functions: it
 `OPTIONS` as `compiler_options`, so the settings never depend on the user's `XLA_FLAGS`.
 `describe()` is what a run records in its metadata. docs/speed.md explains each
 option and the measurement behind it.
+
+The first such function compiled in a process also turns on JAX's persistent compilation cache
+(`cache_dir`), so a program that one run compiled (a train step takes 20-35 s on a 2-core CPU)
+loads from disk in the next run, evaluation or suite member with the same shapes and config.
 """
 
 from __future__ import annotations
 
+import os
+import pathlib
 from typing import Any
 
 import jax
@@ -21,6 +27,44 @@ OPTIONS: dict[str, str] = {
     # backward for this model's shapes (docs/speed.md has the measurements).
     "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT",
 }
+
+
+CACHE_ENV = "VTJAX_COMPILATION_CACHE"
+"""Environment variable: the folder of the compilation cache, or "off" for none."""
+CACHE_MAX_BYTES = 4 << 30
+"""Size at which JAX's cache starts deleting its least recently used programs."""
+
+
+def cache_dir(environ: dict[str, str] | None = None) -> str | None:
+    """The persistent compilation cache vtjax uses: JAX's own `jax_compilation_cache_dir` when
+    the user set one (by `JAX_COMPILATION_CACHE_DIR` or in code), else `$VTJAX_COMPILATION_CACHE`
+    ("off": none), else `$XDG_CACHE_HOME/vtjax/xla` (default `~/.cache/vtjax/xla`).
+
+    The cache holds executables that JAX loads and runs, so it belongs in a folder only its
+    owner can write (JAX's own warning); the default is in the user's home.
+    """
+    environ = os.environ if environ is None else environ
+    if jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    chosen = environ.get(CACHE_ENV, "")
+    if chosen.lower() == "off":
+        return None
+    if chosen:
+        return chosen
+    home = environ.get("XDG_CACHE_HOME") or str(pathlib.Path.home() / ".cache")
+    return str(pathlib.Path(home) / "vtjax" / "xla")
+
+
+def use_cache() -> str | None:
+    """Points JAX's persistent compilation cache at `cache_dir()` and returns it. JAX opens the
+    cache at the first compilation that finds a folder set, so this works until then; vtjax
+    bounds the size only of a cache it chose itself."""
+    folder = cache_dir()
+    if folder and folder != jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", folder)
+        if jax.config.jax_compilation_cache_max_size == -1:  # JAX's default: unbounded
+            jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
+    return folder
 
 
 def options_for(backend: str | None = None) -> dict[str, str]:
@@ -40,6 +84,7 @@ class _Jitted:
 
     def _get(self):
         if self._jitted is None:
+            use_cache()
             self._jitted = jax.jit(self._fn, compiler_options=options_for(), **self._kwargs)
         return self._jitted
 
@@ -62,4 +107,5 @@ def describe() -> dict[str, Any]:
         "backend": jax.default_backend(),
         "jax_version": jax.__version__,
         "compiler_options": options_for(),
+        "compilation_cache": jax.config.jax_compilation_cache_dir,
     }
