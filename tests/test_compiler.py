@@ -40,7 +40,7 @@ def _child(env_extra: dict[str, str], home: pathlib.Path) -> dict:
     out = subprocess.run(
         [sys.executable, "-c", _CHILD], env=env, capture_output=True, text=True, check=True
     )
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return {**json.loads(out.stdout.strip().splitlines()[-1]), "stderr": out.stderr}
 
 
 def test_cache_dir_order_of_precedence(monkeypatch, tmp_path):
@@ -95,3 +95,12 @@ def test_options_reach_the_compiled_program():
     assert compiler.describe()["compiler_options"] == compiler.OPTIONS
     assert "kind=kCustom" in default and "ynn" in default.lower()
     assert "convolution(" in ours and "kind=kCustom" not in ours and "ynn" not in ours.lower()
+
+
+def test_a_cache_folder_that_cannot_be_made_is_a_warning_and_no_cache(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    result = _child({"VTJAX_COMPILATION_CACHE": str(blocker / "xla")}, tmp_path / "home")
+    assert result["cache"] is None and result["hits"] == result["misses"] == 0
+    warning = result["stderr"]
+    assert str(blocker / "xla") in warning and "VTJAX_COMPILATION_CACHE" in warning

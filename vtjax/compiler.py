@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+import warnings
 from typing import Any
 
 import jax
@@ -56,11 +57,21 @@ def cache_dir(environ: dict[str, str] | None = None) -> str | None:
 
 
 def use_cache() -> str | None:
-    """Points JAX's persistent compilation cache at `cache_dir()` and returns it. JAX opens the
-    cache at the first compilation that finds a folder set, so this works until then; vtjax
-    bounds the size only of a cache it chose itself."""
+    """Points JAX's persistent compilation cache at `cache_dir()` and returns it (None: no
+    cache, with a warning when the folder cannot be created). JAX opens the cache at the first
+    compilation that finds a folder set, so this works until then; vtjax bounds the size only of
+    a cache it chose itself."""
     folder = cache_dir()
     if folder and folder != jax.config.jax_compilation_cache_dir:
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError as err:
+            warnings.warn(
+                f"vtjax: cannot create the compilation cache folder {folder} ({err}); compiling "
+                f"without it. Set {CACHE_ENV} to a folder you can write, or to off.",
+                stacklevel=3,
+            )
+            return None
         jax.config.update("jax_compilation_cache_dir", folder)
         if jax.config.jax_compilation_cache_max_size == -1:  # JAX's default: unbounded
             jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
