@@ -85,9 +85,6 @@ def launch(calls: list, tmp: pathlib.Path, name: str, devices: int, env: dict | 
         "JAX_COMPILATION_CACHE_DIR": str(tmp / "cache"),
         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
     }
-    # Compiling dominates these 4-step runs: skip the expensive LLVM passes (--xla_backend_
-    # optimization_level=0 would be faster still, but makes this model's update NaN on CPU).
-    environ["XLA_FLAGS"] = "--xla_llvm_disable_expensive_passes=true"
     command = [sys.executable, str(WORKER), str(tmp / f"{name}.json")]
     return subprocess.Popen(command, env=environ, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
