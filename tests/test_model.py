@@ -1,5 +1,6 @@
 """The per-step predictor and the scanned rollout at tiny sizes (32 px, width 1/8)."""
 
+import functools
 import itertools
 
 import jax
@@ -31,18 +32,48 @@ def make_batch(seed=0, batch=B, steps=T):
     }
 
 
-def loop_rollout(params, config, batch, context_frames):
-    """A plain Python loop over time calling the per-step predictor: the rollout's oracle."""
-    target, condition = config.model.target, config.model.condition
-    state = predictor.zero_state(config, batch[target].shape[0])
-    predictions, previous = [], None
-    for t in range(batch[target].shape[1] - 1):
-        frame = batch[target][:, t] if t < context_frames else previous
+# One predictor step, and its vector-Jacobian product, each compiled once: the oracle below
+# loops over them in Python (a gradient program of the whole unrolled loop took 48 s to
+# compile; these two take about a third of that).
+jit_step = jax.jit(predictor.step, static_argnums=1)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def step_vjp(params, config, state, frame, condition, action, cotangents):
+    """Cotangents of (params, state, frame) for `cotangents` of (prediction, next state)."""
+
+    def step(p, s, x):
+        prediction, next_state, _ = predictor.step(p, config, s, x, condition, action)
+        return prediction, next_state
+
+    return jax.vjp(step, params, state, frame)[1](cotangents)
+
+
+def loop_loss_and_grad(params, config, batch, context_frames):
+    """The rollout's oracle: a plain Python loop over time calling the per-step predictor, then
+    backpropagation through time written out, from the last step back to the first. No scan,
+    checkpointing or rollout code of the model. Returns (MSE, its gradient, predictions
+    `[B, T-1, H, W, 3]`)."""
+    target, condition = batch[config.model.target], config.model.condition
+    state = predictor.zero_state(config, target.shape[0])
+    inputs, predictions = [], []
+    for t in range(target.shape[1] - 1):
+        frame = target[:, t] if t < context_frames else predictions[-1]
         cond = None if condition == "none" else batch[condition][:, t]
         action = batch["action"][:, t + 1] if config.model.use_action else None
-        previous, state, _ = predictor.step(params, config, state, frame, cond, action)
-        predictions.append(previous)
-    return jnp.stack(predictions, axis=1)
+        inputs.append((state, frame, cond, action))
+        prediction, state, _ = jit_step(params, config, state, frame, cond, action)
+        predictions.append(prediction)
+    error = jnp.stack(predictions, axis=1) - target[:, 1:]
+    d_predictions = 2.0 * error / error.size  # d mean(error^2) / d prediction
+    d_params = jax.tree.map(jnp.zeros_like, params)
+    d_state = jax.tree.map(jnp.zeros_like, state)
+    d_frame = jnp.zeros_like(predictions[0])  # reaches the previous prediction when it is fed back
+    for t in reversed(range(len(predictions))):
+        d_prediction = d_predictions[:, t] + (d_frame if t + 1 >= context_frames else 0.0)
+        d_step, d_state, d_frame = step_vjp(params, config, *inputs[t], (d_prediction, d_state))
+        d_params = jax.tree.map(jnp.add, d_params, d_step)
+    return jnp.mean(jnp.square(error)), d_params, jnp.stack(predictions, axis=1)
 
 
 @pytest.fixture(scope="module")
@@ -54,24 +85,19 @@ def default_setup():
 @pytest.fixture(scope="module")
 def short_setup(default_setup):
     """Two prediction steps, one fed the ground truth and one the model's own prediction
-    (context 1): both paths of the scan, and the fewest the unrolled oracle (whose gradient
-    compiles slowly) needs. The float32 gradient test and the bfloat16 tests share its
-    compiled programs."""
+    (context 1): both paths of the scan, and the fewest steps an unrolled oracle or rollout
+    (whose programs compile slowly) needs. The float32 gradient, unrolled and bfloat16 tests
+    share its compiled programs."""
     config, params, _ = default_setup
     return config, params, make_batch(2, steps=3)
 
 
 def test_scanned_rollout_equals_python_loop_outputs_and_gradients(short_setup):
     config, params, batch = short_setup
+    want_value, want_grads, looped = loop_loss_and_grad(params, config, batch, 1)
     scanned = model.jit_rollout(params, config, batch, context_frames=1)
-    looped = jax.jit(loop_rollout, static_argnums=(1, 3))(params, config, batch, 1)
     np.testing.assert_allclose(scanned, looped, atol=1e-5)
-
-    def loop_loss(p):
-        return jnp.mean(jnp.square(loop_rollout(p, config, batch, 1) - batch["vision"][:, 1:]))
-
     value, grads = model.loss_and_grad(params, config, batch, context_frames=1)
-    want_value, want_grads = jax.jit(jax.value_and_grad(loop_loss))(params)
     np.testing.assert_allclose(value, want_value, rtol=1e-5)
     flat_got = jax.tree.leaves_with_path(grads)
     flat_want = dict(jax.tree.leaves_with_path(want_grads))
@@ -99,12 +125,12 @@ def test_rollout_backward_recomputes_no_convolution_unless_remat(short_setup, mo
     assert saved == plain < recomputed, (saved, plain, recomputed)
 
 
-def test_unrolled_rollout_equals_scanned(default_setup):
-    config, params, batch = default_setup
+def test_unrolled_rollout_equals_scanned(short_setup):
+    config, params, batch = short_setup
     unrolled = C.replace(config, model={"unroll": True})
     np.testing.assert_allclose(
-        model.jit_rollout(params, unrolled, batch, context_frames=2),
-        model.jit_rollout(params, config, batch, context_frames=2),
+        model.jit_rollout(params, unrolled, batch, context_frames=1),
+        model.jit_rollout(params, config, batch, context_frames=1),
         atol=1e-5,
     )
 
