@@ -46,11 +46,11 @@ def pytest_unconfigure(config):
             os.environ.pop(name, None)
 
 
-# The groups that take longest, longest first (seconds of one 2-worker run on a 2-core machine,
-# 2026-12-17): the multi-process runs (250), the files sharing `tiny_run` (300), the model
-# (260), PyTorch parity (200) and the suite runner (150). They start first, so the short
-# files fill in at the end instead of one long group running alone.
-LONGEST_FIRST = ("test_distributed", "tiny_run", "test_model", "test_torch_parity", "test_suite")
+# The groups that take longest, longest first (seconds of their tests in one 2-worker run on a
+# 2-core machine, 2026-12-17): the files sharing `tiny_run` (314), the multi-process runs (285),
+# the model (284), PyTorch parity (214) and the suite runner (172). They start first, so the
+# short files fill in at the end instead of one long group running alone.
+LONGEST_FIRST = ("tiny_run", "test_distributed", "test_model", "test_torch_parity", "test_suite")
 
 
 def pytest_collection_modifyitems(config, items):

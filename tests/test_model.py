@@ -33,8 +33,8 @@ def make_batch(seed=0, batch=B, steps=T):
 
 
 # One predictor step, and its vector-Jacobian product, each compiled once: the oracle below
-# loops over them in Python (a gradient program of the whole unrolled loop took 48 s to
-# compile; these two take about a third of that).
+# loops over them in Python (with the gradient of the whole unrolled loop compiled as one
+# program instead, 48 s of compilation, the test took 56 s against 47 s).
 jit_step = jax.jit(predictor.step, static_argnums=1)
 
 
