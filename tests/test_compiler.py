@@ -47,6 +47,7 @@ def test_cache_dir_order_of_precedence(monkeypatch, tmp_path):
     home = str(tmp_path / "home")
     monkeypatch.setenv("HOME", home)
     users = jax.config.jax_compilation_cache_dir  # the test session's own cache
+    enabled = jax.config.jax_enable_compilation_cache
     try:
         jax.config.update("jax_compilation_cache_dir", None)
         assert compiler.cache_dir({}) == str(pathlib.Path(home) / ".cache" / "vtjax" / "xla")
@@ -57,7 +58,11 @@ def test_cache_dir_order_of_precedence(monkeypatch, tmp_path):
         # A cache the user gave JAX itself wins over everything vtjax would choose.
         jax.config.update("jax_compilation_cache_dir", "/j")
         assert compiler.cache_dir({"VTJAX_COMPILATION_CACHE": "/v"}) == "/j"
+        # JAX's cache switched off wins over any folder.
+        jax.config.update("jax_enable_compilation_cache", False)
+        assert compiler.cache_dir({"VTJAX_COMPILATION_CACHE": "/v"}) is None
     finally:
+        jax.config.update("jax_enable_compilation_cache", enabled)
         jax.config.update("jax_compilation_cache_dir", users)
 
 
@@ -75,6 +80,9 @@ def test_second_process_loads_the_program_from_the_default_cache(tmp_path):
 def test_cache_off_and_user_choice(tmp_path):
     off = _child({"VTJAX_COMPILATION_CACHE": "off"}, tmp_path / "home")
     assert off["cache"] is None and off["hits"] == off["misses"] == 0
+    assert not (tmp_path / "home" / ".cache").exists()
+    jax_off = _child({"JAX_ENABLE_COMPILATION_CACHE": "false"}, tmp_path / "home")
+    assert jax_off["cache"] is None and jax_off["hits"] == jax_off["misses"] == 0
     assert not (tmp_path / "home" / ".cache").exists()
     mine = tmp_path / "mine"
     chosen = _child({"JAX_COMPILATION_CACHE_DIR": str(mine)}, tmp_path / "home")

@@ -37,14 +37,18 @@ CACHE_MAX_BYTES = 4 << 30
 
 
 def cache_dir(environ: dict[str, str] | None = None) -> str | None:
-    """The persistent compilation cache vtjax uses: JAX's own `jax_compilation_cache_dir` when
-    the user set one (by `JAX_COMPILATION_CACHE_DIR` or in code), else `$VTJAX_COMPILATION_CACHE`
-    ("off": none), else `$XDG_CACHE_HOME/vtjax/xla` (default `~/.cache/vtjax/xla`).
+    """The persistent compilation cache vtjax uses: none when the user turned JAX's cache off
+    (`JAX_ENABLE_COMPILATION_CACHE=false` or `jax_enable_compilation_cache` in code), else JAX's
+    own `jax_compilation_cache_dir` when the user set one (by `JAX_COMPILATION_CACHE_DIR` or in
+    code), else `$VTJAX_COMPILATION_CACHE` ("off": none), else `$XDG_CACHE_HOME/vtjax/xla`
+    (default `~/.cache/vtjax/xla`).
 
     The cache holds executables that JAX loads and runs, so it belongs in a folder only its
     owner can write (JAX's own warning); the default is in the user's home.
     """
     environ = os.environ if environ is None else environ
+    if not jax.config.jax_enable_compilation_cache:
+        return None
     if jax.config.jax_compilation_cache_dir:
         return jax.config.jax_compilation_cache_dir
     chosen = environ.get(CACHE_ENV, "")
@@ -118,5 +122,5 @@ def describe() -> dict[str, Any]:
         "backend": jax.default_backend(),
         "jax_version": jax.__version__,
         "compiler_options": options_for(),
-        "compilation_cache": jax.config.jax_compilation_cache_dir,
+        "compilation_cache": cache_dir() and jax.config.jax_compilation_cache_dir,
     }
