@@ -211,6 +211,41 @@ def test_conv_lstm_cell_matches_numpy_equations():
     np.testing.assert_allclose(out, want_out, atol=1e-4)
 
 
+def _plain_gate_activations(gates, forget_bias):
+    i, j, f, o = jnp.split(gates, 4, axis=-1)
+    return jnp.concatenate(
+        [jax.nn.sigmoid(i), jnp.tanh(j), jax.nn.sigmoid(f + forget_bias), jax.nn.sigmoid(o)], -1
+    )
+
+
+@pytest.mark.parametrize("forget_bias", [1.0, 0.0])
+def test_gate_activations_equal_the_plain_form_in_values_and_gradients(forget_bias):
+    """One sigmoid with per-gate affine maps against sigmoid/tanh per gate: values, and the
+    gradient of a weighted sum by autodiff of each, alone and as the body of a `lax.scan`
+    (large pre-activations included, where tanh and sigmoid saturate)."""
+    gates = 4 * rand(3, 2, 5, 5, 12)  # [T, B, H, W, 4C]
+    weights = rand(2, 5, 5, 12)
+
+    def total(activations, x):
+        def body(carry, g):
+            return carry + jnp.sum(activations(g, forget_bias) * weights * carry), None
+
+        return lax.scan(body, jnp.ones(()), x)[0]
+
+    np.testing.assert_allclose(
+        layers.gate_activations(gates, forget_bias),
+        _plain_gate_activations(gates, forget_bias),
+        atol=3e-7,
+    )
+    for loss in (
+        lambda act: lambda x: jnp.sum(act(x, forget_bias) * weights),
+        lambda act: lambda x: total(act, x),
+    ):
+        ours = jax.grad(loss(layers.gate_activations))(gates)
+        plain = jax.grad(loss(_plain_gate_activations))(gates)
+        np.testing.assert_allclose(ours, plain, rtol=1e-5, atol=1e-6 * float(jnp.abs(plain).max()))
+
+
 def test_cbam_matches_numpy_equations():
     params = layers.init_cbam(jax.random.key(2), 32, reduction=16)
     params["channel_mlp1"]["bias"] = rand(2)

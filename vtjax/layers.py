@@ -243,10 +243,32 @@ def conv_lstm(
     """
     c, h = state
     gates = conv(params["gates"], jnp.concatenate([x.astype(dtype), h.astype(dtype)], -1), 1, dtype)
-    i, j, f, o = jnp.split(gates, 4, axis=-1)
-    c_new = c * jax.nn.sigmoid(f + forget_bias) + jax.nn.sigmoid(i) * jnp.tanh(j)
-    h_new = jnp.tanh(c_new) * jax.nn.sigmoid(o)
+    i, j, f, o = jnp.split(gate_activations(gates, forget_bias), 4, axis=-1)
+    c_new = c * f + i * j
+    h_new = jnp.tanh(c_new) * o
     return layer_norm(params["norm"], h_new, epsilon), (c_new, h_new)
+
+
+def gate_activations(gates: jax.Array, forget_bias: float) -> jax.Array:
+    """`[B, H, W, 4C]` gate pre-activations (order i, j, f, o) -> sigmoid(i), tanh(j),
+    sigmoid(f + forget_bias), sigmoid(o), same shape.
+
+    Written as one sigmoid over all 4C channels with per-channel affine maps, using
+    tanh(x) = 2 sigmoid(2x) - 1: every channel then has the same elementwise form, so XLA
+    computes the activations once. With a different function per gate, the gradient's
+    concatenation of the four gate gradients compiled to one large kernel with a branch of
+    transcendental functions per gate; this form takes about 10 % off the train step's compile
+    time (docs/speed.md). The two forms differ by float32 rounding (about 1e-7).
+    """
+    channels = gates.shape[-1] // 4
+
+    def per_gate(i, j, f, o):
+        return jnp.repeat(jnp.array([i, j, f, o], jnp.float32), channels)
+
+    scale = per_gate(1.0, 2.0, 1.0, 1.0)
+    return scale * jax.nn.sigmoid(scale * gates + per_gate(0.0, 0.0, forget_bias, 0.0)) + per_gate(
+        0.0, -1.0, 0.0, 0.0
+    )
 
 
 def init_dense(key: jax.Array, in_features: int, out_features: int) -> dict:
