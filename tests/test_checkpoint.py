@@ -188,6 +188,18 @@ def test_meta_and_restore_return_what_was_saved_without_the_checksum(run):
     assert set(stored) == {*meta(2), checkpoint.CHECKSUM_KEY}
 
 
+def test_an_abstract_target_restores_onto_the_first_local_device(run):
+    """Shapes without shardings (what evaluation without a mesh passes) come back as arrays on
+    this process's first device, the same values as with a concrete target."""
+    abstract = jax.eval_shape(lambda: train_state(0))
+    assert all(getattr(leaf, "sharding", None) is None for leaf in jax.tree.leaves(abstract))
+    with Checkpoints(run) as checkpoints:
+        state, _ = checkpoints.restore("latest", abstract)
+    assert_same(state, train_state(2))
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    assert all(leaf.sharding == device for leaf in jax.tree.leaves(state))
+
+
 def test_the_checksum_covers_every_byte_shape_and_dtype():
     state = train_state(1)
     reference = checkpoint.checksum(state)

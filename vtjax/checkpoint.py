@@ -309,7 +309,7 @@ class Checkpoints:
         """(state, meta) of the step folder `path`, or any exception saying why not."""
         if not any(path.iterdir()):
             raise CheckpointError("the step folder is empty")
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+        abstract = jax.tree.map(_restore_target, like)
         with _quiet_orbax():
             restored = self._checkpointer.restore(
                 path,
@@ -352,6 +352,19 @@ def _user_meta(record: Any) -> dict:
     if not isinstance(record, dict):
         raise CheckpointError("its metadata (meta/metadata) is missing or not a JSON object")
     return {k: v for k, v in record.items() if k != CHECKSUM_KEY}
+
+
+def _restore_target(leaf: Any) -> jax.ShapeDtypeStruct:
+    """What Orbax restores `leaf` as: its shape, dtype and sharding; a leaf without a sharding
+    (an abstract state, as evaluation without a mesh passes) goes to this process's first
+    device, where a fresh state lives. Without a sharding Orbax would read the one each array
+    was saved with from the checkpoint's metadata, which takes longer than reading the arrays
+    of a small state, and places them on the devices of the run that wrote it."""
+    struct = ocp.utils.to_shape_dtype_struct(leaf)
+    if getattr(struct, "sharding", None) is not None:
+        return struct
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    return jax.ShapeDtypeStruct(struct.shape, struct.dtype, sharding=device)
 
 
 def _unreadable(path: pathlib.Path, error: Exception) -> CheckpointError:
