@@ -2,6 +2,7 @@
 
 import errno
 import json
+import os
 import pathlib
 import shutil
 import subprocess
@@ -188,16 +189,38 @@ def test_meta_and_restore_return_what_was_saved_without_the_checksum(run):
     assert set(stored) == {*meta(2), checkpoint.CHECKSUM_KEY}
 
 
-def test_an_abstract_target_restores_onto_the_first_local_device(run):
-    """Shapes without shardings (what evaluation without a mesh passes) come back as arrays on
-    this process's first device, the same values as with a concrete target."""
-    abstract = jax.eval_shape(lambda: train_state(0))
-    assert all(getattr(leaf, "sharding", None) is None for leaf in jax.tree.leaves(abstract))
-    with Checkpoints(run) as checkpoints:
-        state, _ = checkpoints.restore("latest", abstract)
-    assert_same(state, train_state(2))
-    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-    assert all(leaf.sharding == device for leaf in jax.tree.leaves(state))
+# In a process of 2 CPU devices: a state saved from device 1, restored from shapes alone (what
+# evaluation without a mesh passes), prints the devices its arrays landed on.
+RESTORE_ABSTRACT = """
+import sys, jax, jax.numpy as jnp
+from vtjax.checkpoint import Checkpoints
+state = {"w": jnp.arange(12.0).reshape(3, 4), "step": jnp.asarray(7, jnp.int32)}
+on_second = jax.device_put(state, jax.devices()[1])
+with Checkpoints(sys.argv[1]) as checkpoints:
+    checkpoints.save("latest", 1, on_second, {"step": 1})
+    shapes = jax.eval_shape(lambda: state)
+    assert all(getattr(s, "sharding", None) is None for s in jax.tree.leaves(shapes))
+    restored, _ = checkpoints.restore("latest", shapes)
+print(sorted({d.id for leaf in jax.tree.leaves(restored) for d in leaf.devices()}))
+print(restored["w"].tolist(), int(restored["step"]))
+"""
+
+
+def test_an_abstract_target_restores_onto_the_first_local_device(tmp_path):
+    """Shapes without shardings come back on this process's first device, whatever device
+    wrote them, with the saved values."""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_NUM_CPU_DEVICES": "2"}
+    result = subprocess.run(
+        [sys.executable, "-c", RESTORE_ABSTRACT, str(tmp_path / "run")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    devices, values = result.stdout.strip().splitlines()[-2:]
+    assert devices == "[0]"
+    assert values == f"{np.arange(12.0).reshape(3, 4).tolist()} 7"
 
 
 def test_the_checksum_covers_every_byte_shape_and_dtype():

@@ -357,9 +357,9 @@ def _user_meta(record: Any) -> dict:
 def _restore_target(leaf: Any) -> jax.ShapeDtypeStruct:
     """What Orbax restores `leaf` as: its shape, dtype and sharding; a leaf without a sharding
     (an abstract state, as evaluation without a mesh passes) goes to this process's first
-    device, where a fresh state lives. Without a sharding Orbax would first read the one each
-    array was saved with from the checkpoint's metadata (a tiny state's restore: 0.64 s against
-    0.35 s)."""
+    device, where a fresh state lives. Without a sharding Orbax would read the one each array
+    was saved with from the checkpoint's metadata (a tiny state's restore: 0.64 s against
+    0.35 s) and put the arrays back on the devices that wrote them."""
     struct = ocp.utils.to_shape_dtype_struct(leaf)
     if getattr(struct, "sharding", None) is not None:
         return struct
