@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import json
 import os
 import pathlib
@@ -53,6 +54,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import torch
+from jax.extend import core as jax_core
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -143,14 +145,18 @@ def step_gflop(config, params, batch) -> float:
 # The steps: each builder returns a blocking `() -> None` (plus compile seconds for JAX).
 
 
-def jax_step(config, params, batch):
-    step = train_step.make_train_step(config)
-    state = state_lib.TrainState(
+def initial_state(config, params) -> state_lib.TrainState:
+    return state_lib.TrainState(
         step=jnp.zeros((), jnp.int32),
         params=jax.tree.map(jnp.copy, params),  # the step donates (deletes) its input state
         opt_state=state_lib.optimizer(config).init(params),
         rng=jax.random.PRNGKey(0),
     )
+
+
+def jax_step(config, params, batch):
+    step = train_step.make_train_step(config)
+    state = initial_state(config, params)
     batch = jax.device_put(train_step.train_batch(config, batch))
     start = time.perf_counter()
     compiled = step.lower(state, batch).compile()
@@ -271,6 +277,92 @@ def profile_step(run) -> dict:
     }
 
 
+def _sub_jaxprs(eqn):
+    for value in eqn.params.values():
+        for item in value if isinstance(value, (tuple, list)) else (value,):
+            if isinstance(item, jax_core.ClosedJaxpr):
+                yield item.jaxpr
+            elif isinstance(item, jax_core.Jaxpr):
+                yield item
+
+
+def convolution_calls(jaxpr, times: int = 1, calls=None) -> dict:
+    """The convolutions a program runs: `{signature: [equation, calls]}`, walking every inner
+    jaxpr (jit, checkpoint, custom VJP) and counting a `lax.scan` body once per iteration.
+
+    The signature is the operands' shapes and dtypes and the convolution's parameters, so equal
+    convolutions at different places of the program are one entry. A convolution inside a
+    `while` or `cond` has no static count, and is an error.
+    """
+    calls = {} if calls is None else calls
+    for eqn in jaxpr.eqns:
+        if eqn.primitive is jax.lax.conv_general_dilated_p:
+            operands = tuple((v.aval.shape, str(v.aval.dtype)) for v in eqn.invars)
+            key = (operands, tuple(sorted((k, repr(v)) for k, v in eqn.params.items())))
+            calls.setdefault(key, [eqn, 0])[1] += times
+            continue
+        inner = times * eqn.params["length"] if eqn.primitive.name == "scan" else times
+        for sub in _sub_jaxprs(eqn):
+            found = convolution_calls(sub, inner, {})
+            if found and eqn.primitive.name in ("while", "cond"):
+                raise ValueError(f"a convolution inside a {eqn.primitive.name}: no static count")
+            for key, (conv, n) in found.items():
+                calls.setdefault(key, [conv, 0])[1] += n
+    return calls
+
+
+def convolution_profile(config, params, batch, step_s: float, top: int = 8) -> dict:
+    """Seconds the JAX train step spends in convolutions: each distinct convolution of the
+    step's program compiled alone (with the project's compiler options), timed (median of 3
+    after a warm-up) and multiplied by its number of calls.
+
+    Why not the trace: XLA:CPU runs a convolution's work on its thread pool, outside the traced
+    thunk spans, so `profile_step` sees only part of it. Timed alone, a small convolution also
+    pays a dispatch (tens of microseconds), so this overstates the share of a small model's
+    convolutions; at 64x64 and above the dispatch is well under 1 %.
+    """
+    state = initial_state(config, params)
+    traced = train_step.make_train_step(config).trace(state, train_step.train_batch(config, batch))
+    rows, total_s, total_flop = [], 0.0, 0.0
+    for eqn, calls in convolution_calls(traced.jaxpr.jaxpr).values():
+        lhs, rhs = (jnp.ones(v.aval.shape, v.aval.dtype) for v in eqn.invars)
+        conv = compiler.jit(functools.partial(eqn.primitive.bind, **eqn.params))
+        compiled = conv.lower(lhs, rhs).compile()
+        cost = compiled.cost_analysis()
+        flop = float((cost[0] if isinstance(cost, list) else cost).get("flops", 0.0))
+        compiled(lhs, rhs).block_until_ready()
+        seconds = []
+        for _ in range(3):
+            start = time.perf_counter()
+            compiled(lhs, rhs).block_until_ready()
+            seconds.append(time.perf_counter() - start)
+        s = statistics.median(seconds)
+        total_s, total_flop = total_s + s * calls, total_flop + flop * calls
+        rows.append({
+            "lhs": list(lhs.shape), "rhs": list(rhs.shape), "calls": calls,
+            "seconds": s * calls, "gflops": flop / s / 1e9,
+        })  # fmt: skip
+    rows.sort(key=lambda r: -r["seconds"])
+    return {
+        "seconds": total_s,
+        "share_of_step": total_s / step_s,
+        "gflop": total_flop / 1e9,
+        "gflops": total_flop / total_s / 1e9,
+        "distinct": len(rows),
+        "calls": sum(r["calls"] for r in rows),
+        "largest": rows[:top],
+    }
+
+
+def torch_convolution_s(run) -> float:
+    """Seconds one PyTorch step spends in convolutions, forward and backward (the profiler's
+    inclusive CPU time of `aten::convolution` and `aten::convolution_backward`)."""
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        run()
+    names = ("aten::convolution", "aten::convolution_backward")
+    return sum(e.cpu_time_total for e in prof.key_averages() if e.key in names) / 1e6
+
+
 def run_case(name: str, args) -> dict:
     config = case_config(name)
     batch = make_batch(config)
@@ -356,6 +448,10 @@ def run_case(name: str, args) -> dict:
         }
     if args.profile == "always" or (args.profile == "auto" and row["ratio"] > GOAL):
         row["jax_profile"] = profile_step(jax_f32)
+        row["jax_convolutions"] = convolution_profile(config, params, batch, median["jax"])
+        row["torch_convolution_s"] = torch_convolution_s(fns[f"torch/{layout}/{threads}"])
+        # The ratio if everything but JAX's convolutions took no time.
+        row["convolution_bound_ratio"] = row["jax_convolutions"]["seconds"] / torch_s
     print_row(name, row)
     return row
 
@@ -395,8 +491,23 @@ def print_row(name: str, row: dict) -> None:
     if "jax_compile_s_by_seq_len" in row:
         by_t = ", ".join(f"T={t}: {s:.1f} s" for t, s in row["jax_compile_s_by_seq_len"].items())
         print(f"  JAX train-step compile by sequence length: {by_t}")
+    if "jax_convolutions" in row:
+        c = row["jax_convolutions"]
+        print(
+            f"  JAX convolutions, each timed alone x its calls ({c['calls']} calls, "
+            f"{c['distinct']} distinct): {c['seconds']:.3f} s = {100 * c['share_of_step']:.0f} % "
+            f"of the JAX step, {c['gflop']:.1f} GFLOP at {c['gflops']:.0f} GFLOP/s; PyTorch's "
+            f"convolutions {row['torch_convolution_s']:.3f} s of its step\n"
+            f"  JAX convolutions alone / PyTorch step: {row['convolution_bound_ratio']:.2f} "
+            f"(the ratio if nothing else took time)"
+        )
+        for r in c["largest"]:
+            print(
+                f"    {str(r['lhs']):22} * {str(r['rhs']):22} x{r['calls']:<4} "
+                f"{r['seconds']:7.3f} s {r['gflops']:5.0f} GFLOP/s"
+            )
     if "jax_profile" in row:
-        print("  JAX step, share of summed XLA thunk time by kind:")
+        print("  JAX step, share of traced XLA thunk time by kind (convolutions under-counted):")
         for kind, share in row["jax_profile"]["by_kind"].items():
             print(f"    {kind:40} {100 * share:5.1f} %")
         print("  top operations:")
