@@ -22,7 +22,8 @@ def _vs_torch():
 
 
 def _conv(x, w):
-    return lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    dimensions = ("NHWC", "HWIO", "NHWC")
+    return lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=dimensions)
 
 
 def test_convolution_calls_counts_scan_iterations_and_inner_jaxprs():
