@@ -32,8 +32,13 @@ The load average and the CPU steal time (the share of the timed rounds that the 
 to other virtual machines, from /proc/stat) are printed: the ratios are what to compare on a
 shared machine, but under steal PyTorch's one-thread variant can come out fastest while JAX
 keeps its pool of one thread per core, which biases the ratio against JAX. When JAX's
-float32 step is above 0.67x PyTorch's (`--profile auto`), one more step is traced with
-`jax.profiler` and the time per XLA operation kind is printed and saved.
+float32 step is above 0.67x PyTorch's (`--profile auto`), the benchmark shows where the time
+goes: the JAX step's convolutions timed directly (`convolution_profile`: each distinct one
+compiled alone and multiplied by its calls, which also gives the ratio if nothing but them took
+time), PyTorch's convolutions from its profiler, and one more JAX step traced with
+`jax.profiler`, its time per XLA operation kind. The trace ranks the work beside the
+convolutions, not against them: XLA:CPU runs a convolution's work on its thread pool, outside
+the traced spans.
 """
 
 from __future__ import annotations
@@ -319,7 +324,9 @@ def convolution_profile(config, params, batch, step_s: float, top: int = 8) -> d
     Why not the trace: XLA:CPU runs a convolution's work on its thread pool, outside the traced
     thunk spans, so `profile_step` sees only part of it. Timed alone, a small convolution also
     pays a dispatch (tens of microseconds), so this overstates the share of a small model's
-    convolutions; at 64x64 and above the dispatch is well under 1 %.
+    convolutions; at 64x64 and above the dispatch is well under 1 %. The count is of the traced
+    program, before XLA removes dead code: it includes the input gradient of the condition
+    encoder's first convolution, whose frames are data (0.03 s of the 64x64 step's 12.8 s).
     """
     state = initial_state(config, params)
     traced = train_step.make_train_step(config).trace(state, train_step.train_batch(config, batch))
@@ -354,13 +361,17 @@ def convolution_profile(config, params, batch, step_s: float, top: int = 8) -> d
     }
 
 
-def torch_convolution_s(run) -> float:
+def torch_convolution_profile(run) -> dict:
     """Seconds one PyTorch step spends in convolutions, forward and backward (the profiler's
-    inclusive CPU time of `aten::convolution` and `aten::convolution_backward`)."""
+    inclusive CPU time of `aten::convolution` and `aten::convolution_backward`), and their share
+    of that profiled step's wall time (the profiler slows the step it records)."""
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        start = time.perf_counter()
         run()
+        step_s = time.perf_counter() - start
     names = ("aten::convolution", "aten::convolution_backward")
-    return sum(e.cpu_time_total for e in prof.key_averages() if e.key in names) / 1e6
+    seconds = sum(e.cpu_time_total for e in prof.key_averages() if e.key in names) / 1e6
+    return {"seconds": seconds, "profiled_step_s": step_s, "share_of_step": seconds / step_s}
 
 
 def run_case(name: str, args) -> dict:
@@ -449,7 +460,7 @@ def run_case(name: str, args) -> dict:
     if args.profile == "always" or (args.profile == "auto" and row["ratio"] > GOAL):
         row["jax_profile"] = profile_step(jax_f32)
         row["jax_convolutions"] = convolution_profile(config, params, batch, median["jax"])
-        row["torch_convolution_s"] = torch_convolution_s(fns[f"torch/{layout}/{threads}"])
+        row["torch_convolutions"] = torch_convolution_profile(fns[f"torch/{layout}/{threads}"])
         # The ratio if everything but JAX's convolutions took no time.
         row["convolution_bound_ratio"] = row["jax_convolutions"]["seconds"] / torch_s
     print_row(name, row)
@@ -492,12 +503,13 @@ def print_row(name: str, row: dict) -> None:
         by_t = ", ".join(f"T={t}: {s:.1f} s" for t, s in row["jax_compile_s_by_seq_len"].items())
         print(f"  JAX train-step compile by sequence length: {by_t}")
     if "jax_convolutions" in row:
-        c = row["jax_convolutions"]
+        c, t = row["jax_convolutions"], row["torch_convolutions"]
         print(
             f"  JAX convolutions, each timed alone x its calls ({c['calls']} calls, "
             f"{c['distinct']} distinct): {c['seconds']:.3f} s = {100 * c['share_of_step']:.0f} % "
-            f"of the JAX step, {c['gflop']:.1f} GFLOP at {c['gflops']:.0f} GFLOP/s; PyTorch's "
-            f"convolutions {row['torch_convolution_s']:.3f} s of its step\n"
+            f"of the JAX step, {c['gflop']:.1f} GFLOP at {c['gflops']:.0f} GFLOP/s\n"
+            f"  PyTorch convolutions (its profiler): {t['seconds']:.3f} s = "
+            f"{100 * t['share_of_step']:.0f} % of a profiled step of {t['profiled_step_s']:.3f} s\n"
             f"  JAX convolutions alone / PyTorch step: {row['convolution_bound_ratio']:.2f} "
             f"(the ratio if nothing else took time)"
         )
