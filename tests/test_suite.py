@@ -1,25 +1,42 @@
-"""The suite runner end to end on the tiny CI suite: an uninterrupted run, and one killed inside
-its second run (the first finished) and rerun, give the same report."""
+"""The suite runner end to end on the tiny CI suite: an uninterrupted run, one killed inside its
+second run (the first finished) and rerun, and two processes sharing one output folder give the
+same report; a run held by another process is skipped and taken over once its holder ends; a
+run with no intact checkpoint stops the suite with one error line."""
 
 import itertools
 import json
 import os
 import pathlib
+import shutil
 import signal
+import socket
 import subprocess
 import sys
+import textwrap
 import time
 
 import pytest
 
 from vtjax import config as config_lib
-from vtjax import stats, suite
+from vtjax import stats, suite, training
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
-def overrides(tmp_path):
-    return [f"data.synthetic_dir={tmp_path / 'data'}"]
+def suite_command(out: pathlib.Path, extra: list[str], *options: str) -> list[str]:
+    command = [sys.executable, "-m", "vtjax.suite", "run", "ci", "--out", str(out), *options]
+    return [*command, "--set", *extra]
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory):
+    """(OUT, overrides) of the CI suite run uninterrupted by one process: the report the other
+    ways of running it must give."""
+    base = tmp_path_factory.mktemp("straight")
+    extra = [f"data.synthetic_dir={base / 'data'}"]
+    suite.run_suite("ci", base / "out", overrides=extra)
+    return base / "out", extra
 
 
 def report_files(out: pathlib.Path) -> dict:
@@ -32,13 +49,12 @@ def report_files(out: pathlib.Path) -> dict:
 def kill_inside_second_run(out: pathlib.Path, extra: list[str]) -> None:
     """Starts the suite in a subprocess and kills it (SIGKILL) once the second run has logged a
     training step, so the first run is finished and the second one is cut off mid-training."""
-    command = [sys.executable, "-m", "vtjax.suite", "run", "ci", "--out", str(out), "--set", *extra]
     process = subprocess.Popen(
-        command,
+        suite_command(out, extra),
         cwd=ROOT,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        env=ENV,
     )
     second = out / "runs" / "vision_only-seed0" / "metrics.jsonl"
     deadline = time.monotonic() + 600
@@ -53,10 +69,9 @@ def kill_inside_second_run(out: pathlib.Path, extra: list[str]) -> None:
         process.wait()
 
 
-def test_interrupted_and_rerun_suite_gives_the_report_of_an_uninterrupted_one(tmp_path):
-    extra = overrides(tmp_path)
-    straight = tmp_path / "straight"
-    report = suite.run_suite("ci", straight, overrides=extra)
+def test_interrupted_and_rerun_suite_gives_the_report_of_an_uninterrupted_one(straight, tmp_path):
+    straight, extra = straight
+    report = json.loads((straight / "report" / "tables.json").read_text())
     assert report["missing"] == []
     assert report["tables"]["tiny"]["evals"]["default"]["rows"][0]["seeds"] == 2
     verdicts = [f["verdict"] for f in report["findings"]]
@@ -140,3 +155,157 @@ def test_suite_files_and_options_are_checked(tmp_path):
     named["scales"]["note"]["set"] = ["train.steps=3"]
     with pytest.raises(suite.SuiteError, match="another suite"):
         suite.record_settings(tmp_path / "named", {**settings, "suite": named})
+
+
+def trained_steps(workdir: pathlib.Path) -> list[int]:
+    rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    return [row["step"] for row in rows if row["split"] == "train"]
+
+
+def test_two_processes_on_one_folder_split_the_runs_and_give_one_processs_report(
+    straight, tmp_path
+):
+    straight, extra = straight
+    shared = tmp_path / "shared"
+    processes = [
+        subprocess.Popen(
+            suite_command(shared, extra),
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=ENV,
+        )
+        for _ in range(2)
+    ]
+    outputs = [process.communicate(timeout=900) for process in processes]
+    for process, (_, stderr) in zip(processes, outputs, strict=True):
+        assert process.returncode == 0, stderr
+        assert "Traceback" not in stderr
+    # Each process names the runs it finished; each run's mark names the process that did.
+    done = [
+        {line.split(" done: ")[0] for line in stdout.splitlines() if " done: train " in line}
+        for stdout, _ in outputs
+    ]
+    settings = json.loads((shared / "suite.json").read_text())
+    names = {run.name for run in suite.distinct(suite.plan(settings, shared))}
+    assert len(names) == 4
+    assert done[0] and done[1] and not done[0] & done[1] and done[0] | done[1] == names
+    steps = json.loads((straight / "runs" / "vision_action-seed0" / "config.json").read_text())
+    steps = steps["train"]["steps"]
+    for process, runs in zip(processes, done, strict=True):
+        for name in runs:
+            mark = json.loads((shared / "runs" / name / suite.DONE).read_text())
+            assert (mark["pid"], mark["host"]) == (process.pid, socket.gethostname())
+            # Trained once, by that process: every step logged once, none redone.
+            assert trained_steps(shared / "runs" / name) == list(range(1, steps + 1))
+            assert not (shared / "runs" / name / "metrics.orphaned.jsonl").exists()
+    assert report_files(shared) == report_files(straight)
+
+
+# Holds the lock of the run directory argv[1] and rewrites its lock file to name a process on
+# another host (pid argv[2], which is not alive here): only the flock says the lock is held.
+FOREIGN_HOLDER = """
+import json, os, sys, time
+from vtjax import lock
+hold = lock.WorkdirLock(sys.argv[1])
+hold.acquire()
+with open(hold.path, "r+") as file:
+    file.truncate()
+    file.write(json.dumps({"pid": int(sys.argv[2]), "host": "node-b", "started": "",
+                           "command": "python -m vtjax.suite run ci"}))
+print("held", flush=True)
+time.sleep(600)
+"""
+
+
+def test_a_run_held_by_another_host_is_skipped_and_taken_over_once_its_holder_ends(
+    straight, tmp_path
+):
+    _, extra = straight
+    out = tmp_path / "out"
+    held, free = out / "runs" / "vision_action-seed0", out / "runs" / "vision_only-seed0"
+    gone = subprocess.Popen(["true"])
+    gone.wait()  # its pid no longer runs here
+    holder = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(FOREIGN_HOLDER), str(held), str(gone.pid)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        text=True,
+        env=ENV,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        # Without waiting: the free run is done, the held one left to its holder, not stolen.
+        first = subprocess.run(
+            suite_command(out, extra, "--seeds", "0", "--no-wait"),
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            env=ENV,
+            timeout=600,
+        )
+        assert first.returncode == 0, first.stderr
+        assert "Traceback" not in first.stderr
+        skips = [line for line in first.stdout.splitlines() if line.startswith("skip ")]
+        assert len(skips) == 1 and skips[0].startswith("skip vision_action-seed0: held by pid")
+        assert "on host node-b" in skips[0]
+        assert "left to the processes that hold them: vision_action-seed0" in first.stdout
+        assert (free / suite.DONE).is_file() and not (held / suite.DONE).exists()
+        assert not (held / "metrics.jsonl").exists()
+        assert json.loads((held / ".vtjax.lock").read_text())["host"] == "node-b"
+        tables = json.loads((out / "report" / "tables.json").read_text())
+        assert tables["missing"] == ["vision_action-seed0"]
+
+        # Waiting: the suite looks again, and takes the run over once its holder has ended.
+        second = subprocess.Popen(
+            suite_command(out, extra, "--seeds", "0"),
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=ENV,
+        )
+        lines = []
+        for line in second.stdout:
+            lines.append(line)
+            if line.startswith("waiting for the other processes to finish vision_action-seed0"):
+                break
+        assert lines and lines[-1].startswith("waiting"), lines
+        holder.kill()
+        holder.wait()
+        stdout, stderr = second.communicate(timeout=600)
+        assert second.returncode == 0, stderr
+        assert "Traceback" not in stderr
+        assert "taking over the stale lock" in stderr and "node-b" in stderr
+        assert "vision_action-seed0 done: train" in stdout
+        assert json.loads((out / "report" / "tables.json").read_text())["missing"] == []
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_run_with_no_intact_checkpoint_stops_the_suite_with_one_error_line(straight, tmp_path):
+    _, extra = straight
+    out = tmp_path / "out"
+    settings = suite.settings_for("ci", scale="cpu", seeds=[0], only=None, overrides=extra)
+    first = suite.distinct(suite.plan(settings, out))[0]
+    training.train(first.config, first.workdir)
+    steps = [step for step in (first.workdir / "checkpoints").glob("*/*") if step.is_dir()]
+    assert steps
+    for step in steps:  # every checkpoint damaged: its step folder emptied
+        shutil.rmtree(step)
+        step.mkdir()
+    result = subprocess.run(
+        suite_command(out, extra, "--seeds", "0"),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=600,
+    )
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "no intact checkpoint" in errors[0], result.stderr
+    assert not (first.workdir / suite.DONE).exists()

@@ -4,8 +4,11 @@ The holder keeps an exclusive `flock` on `DIR/.vtjax.lock`, a JSON file naming i
 (`{"pid", "host", "started", "command"}`). The kernel drops a flock when its process ends,
 however it ends (`kill -9` included), so the flock, not the file, says whether the lock is held:
 
-- the flock is taken: a second process gets `LockError` naming the holder's pid and host, and
-  what to do;
+- the flock is taken: a second process gets `LockHeld` (a `LockError`) naming the holder's pid
+  and host, and what to do. A holder on another host (a run directory on a shared file system)
+  cannot be checked for life: its lock is held for as long as its flock is, whatever pid the
+  file names, and is taken over only once the file system has dropped that flock (when its
+  process ends; for a crashed host, when the file server lets its locks go);
 - the file is there but its flock is free: its holder died; the lock is taken over, with a
   warning on stderr naming the old pid;
 - the flock is taken but the pid in the file is dead on this host: a process the holder forked
@@ -17,10 +20,14 @@ same directory share one hold (so training can evaluate its workdir with the loc
 last release frees it. A forked child is another process. Releasing deletes the lock file (if it
 is still the one this process locked) and the directory if `acquire` created it and it is
 still empty; nothing else.
+
+`exclusive(path)` is a different, blocking lock for the short updates that several processes
+make to one shared file (the experiment suite's settings and report, `vtjax.suite`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import errno
@@ -31,6 +38,7 @@ import pathlib
 import socket
 import sys
 import threading
+from collections.abc import Iterator
 
 LOCK_FILE = ".vtjax.lock"
 # Bound on how often acquire retries when the lock file is replaced under it (by a releasing
@@ -41,6 +49,15 @@ _ATTEMPTS = 20
 class LockError(RuntimeError):
     """The workdir is held by another process, or its lock file cannot be made; the message
     names the holder (pid, host, start) and what to do."""
+
+
+class LockHeld(LockError):
+    """The workdir is held by another live process (or one on another host); `holder` is its
+    lock file's JSON (`{}` when it has not written it yet)."""
+
+    def __init__(self, message: str, holder: dict):
+        super().__init__(message)
+        self.holder = holder
 
 
 @dataclasses.dataclass
@@ -96,6 +113,25 @@ class WorkdirLock:
         self.release()
 
 
+@contextlib.contextmanager
+def exclusive(path: str | os.PathLike) -> Iterator[None]:
+    """Holds an exclusive flock on `path` (created if missing) for the duration, waiting for
+    any other holder: for a short read-modify-write of files that several processes share.
+    The file stays, empty: deleting it would let a waiter lock a file no newcomer sees."""
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    except OSError as err:
+        raise LockError(f"cannot write the lock file {path} ({err.strerror})") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError as err:  # a file system without locks
+            raise LockError(f"cannot lock {path} ({err.strerror})") from None
+        yield
+    finally:
+        os.close(fd)
+
+
 def holder(workdir: str | os.PathLike) -> dict:
     """The JSON of `DIR/.vtjax.lock` (`{}` when there is none or it cannot be read), whether
     or not its holder still runs."""
@@ -134,7 +170,7 @@ def _take(workdir: pathlib.Path, path: pathlib.Path) -> _Hold:
             previous = _read(fd)
             os.close(fd)
             if not _dead_here(previous):
-                raise LockError(_refusal(workdir, path, previous)) from None
+                raise LockHeld(_refusal(workdir, path, previous), previous) from None
             _warn_takeover(path, previous, "a process it started still held the file")
             path.unlink(missing_ok=True)
             continue
@@ -146,8 +182,8 @@ def _take(workdir: pathlib.Path, path: pathlib.Path) -> _Hold:
             _warn_takeover(path, previous, "it ended without releasing it")
         _write(fd, _describe_self())
         return _Hold(os.getpid(), fd, 1, created)
-    raise LockError(
-        f"{path} kept changing while taking it: another process is starting in {workdir}"
+    raise LockHeld(
+        f"{path} kept changing while taking it: another process is starting in {workdir}", {}
     )
 
 
@@ -221,7 +257,8 @@ def _dead_here(previous: dict) -> bool:
     )
 
 
-def _who(previous: dict) -> str:
+def describe(previous: dict) -> str:
+    """The holder named by a lock file's JSON, in words."""
     if not previous:
         return "a process that has not written its name yet"
     return (
@@ -233,7 +270,7 @@ def _who(previous: dict) -> str:
 def _refusal(workdir: pathlib.Path, path: pathlib.Path, previous: dict) -> str:
     pid, host = previous.get("pid", "PID"), previous.get("host", "its host")
     return (
-        f"{workdir} is in use by {_who(previous)}. Wait for it to finish, stop it (kill {pid} "
+        f"{workdir} is in use by {describe(previous)}. Wait for it to finish, stop it (kill {pid} "
         f"on {host}; rerunning the same command then resumes the run), or use another "
         f"--workdir. The lock is {path}; it frees itself when its process ends"
     )
@@ -241,7 +278,7 @@ def _refusal(workdir: pathlib.Path, path: pathlib.Path, previous: dict) -> str:
 
 def _warn_takeover(path: pathlib.Path, previous: dict, why: str) -> None:
     print(
-        f"warning: taking over the stale lock {path} of {_who(previous)}: that process is "
+        f"warning: taking over the stale lock {path} of {describe(previous)}: that process is "
         f"gone ({why})",
         file=sys.stderr,
     )

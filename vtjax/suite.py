@@ -1,7 +1,7 @@
 """The paper's experiments as data: train and evaluate every (config, seed), then report.
 
     python -m vtjax.suite run paper --out results/cpu [--seeds 0,1,2] [--only table3,table4]
-                                    [--scale cpu|paper] [--set section.key=value ...]
+                                    [--scale cpu|paper] [--set section.key=value ...] [--no-wait]
     python -m vtjax.suite report results/cpu
 
 A suite file (`configs/suites/NAME.json`, docs/experiments.md) holds:
@@ -24,6 +24,11 @@ finished when `OUT/runs/<name>/suite-run.json` exists; finished runs are skipped
 resumed, so the suite can be killed at any moment and rerun. `OUT/suite.json` records the suite,
 scale, seeds and overrides; a rerun with other settings is refused. The report (`OUT/report/`)
 is rebuilt from the finished runs alone and says which are missing.
+
+Several processes may run one suite on one OUT at once (on one machine or several sharing a file
+system): each run is executed under its run directory's lock, so each is trained by one
+process and the others skip it (`work_through`); suite.json and the report are updated under
+OUT's shared lock. docs/experiments.md gives the commands.
 """
 
 from __future__ import annotations
@@ -31,14 +36,17 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import pathlib
+import socket
 import sys
 import time
 
 import numpy as np
 
-from vtjax import attribution, data, evaluation, stats, training
+from vtjax import attribution, evaluation, lock, stats, training
 from vtjax import config as config_lib
+from vtjax import run as run_lib
 from vtjax.config import Config
 
 SUITES_DIR = pathlib.Path(__file__).resolve().parent.parent / "configs" / "suites"
@@ -60,6 +68,10 @@ METRIC_NAMES = {
     "ssim_outside": "SSIM outside the box",
 }
 DONE = "suite-run.json"
+# OUT/suite.json and OUT/report/ are updated under this lock, by one process at a time.
+SHARED_LOCK = ".suite.lock"
+# How often a process whose remaining runs are all held by other processes looks again.
+POLL_SECONDS = 10.0
 
 
 class SuiteError(ValueError):
@@ -257,7 +269,14 @@ def _without_prose(suite: dict) -> dict:
 def record_settings(out: pathlib.Path, settings: dict) -> dict:
     """Writes OUT/suite.json, or checks that a rerun asks for the same suite, scale and
     overrides. Seeds and groups may grow: the recorded ones become the union (no --only = all).
-    A suite whose texts alone changed is the same suite; the new texts are recorded."""
+    A suite whose texts alone changed is the same suite; the new texts are recorded. The check
+    and the write hold OUT's shared lock, so processes starting together on one folder agree."""
+    run_lib.writable(out, "--out")
+    with lock.exclusive(out / SHARED_LOCK):
+        return _record_settings(out, settings)
+
+
+def _record_settings(out: pathlib.Path, settings: dict) -> dict:
     path = out / "suite.json"
     if path.exists():
         saved = json.loads(path.read_text())
@@ -278,10 +297,7 @@ def record_settings(out: pathlib.Path, settings: dict) -> dict:
         else:
             only = []
         settings = {**saved, "suite": settings["suite"], "seeds": seeds, "only": only}
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(settings, indent=1))
-    tmp.replace(path)
+    run_lib.write_atomically(path, json.dumps(settings, indent=1))
     return settings
 
 
@@ -299,7 +315,9 @@ def finished(run: Run) -> bool:
 
 
 def execute(run: Run) -> dict:
-    """Trains (or resumes), evaluates and scores one run; returns its timings."""
+    """Trains (or resumes), evaluates and scores one run, then marks it finished (DONE: its
+    timings and the pid and host that finished it); returns the mark. The caller holds the
+    run's lock: another process could otherwise take the run between training and the mark."""
     start = time.perf_counter()
     result = training.train(run.config, run.workdir)
     if getattr(result, "status", "") == "interrupted":
@@ -311,11 +329,16 @@ def execute(run: Run) -> dict:
         occlude = True if variant == "occluded" else None
         attribution.attribute(run.workdir, occlude=occlude, out=eval_dir(run, variant))
     done = time.perf_counter()
-    timing = {"train_s": round(trained - start, 1), "eval_s": round(done - trained, 1)}
-    (run.workdir / DONE).write_text(
-        json.dumps({"config": run.config_name, "seed": run.seed, **timing})
-    )
-    return timing
+    mark = {
+        "config": run.config_name,
+        "seed": run.seed,
+        "train_s": round(trained - start, 1),
+        "eval_s": round(done - trained, 1),
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+    }
+    run_lib.write_atomically(run.workdir / DONE, json.dumps(mark))
+    return mark
 
 
 def _clock(seconds: float) -> str:
@@ -324,8 +347,68 @@ def _clock(seconds: float) -> str:
     return f"{hours}:{minutes:02d}:{seconds:02d}"
 
 
-def run_suite(suite_name, out, *, scale="cpu", seeds=None, only=None, overrides=()) -> dict:
-    """Runs every unfinished run of the suite, then writes the report; returns the report."""
+def work_through(runs: list[Run], *, wait: bool = True) -> dict[str, dict]:
+    """Executes every unfinished run that no other process holds, in suite order, pass after
+    pass, until every run is finished or, without `wait`, until the others hold all the rest;
+    returns what the others hold (`{run name: its lock file's JSON}`, empty when all finished).
+
+    A run is executed under its run directory's lock (`vtjax.lock`), so processes on one
+    output folder split the runs between them: a run that another process holds is skipped with
+    one line and tried again after the pass, and once only held runs are left, every
+    POLL_SECONDS (a holder that stops before finishing leaves its run to be taken over). The
+    ETA is the time the unfinished runs take at the pace runs have finished since this process
+    started, its own and the other processes' together."""
+    start, finished_before = time.perf_counter(), sum(map(finished, runs))
+    announced: dict[str, dict] = {}
+    waiting_for: set[str] = set()
+    while True:
+        held, worked = {}, False
+        for run in runs:
+            if finished(run):
+                continue
+            guard = lock.WorkdirLock(run.workdir)
+            try:
+                guard.acquire()
+            except lock.LockHeld as err:
+                held[run.name] = err.holder
+                if announced.get(run.name) != err.holder:
+                    print(f"skip {run.name}: held by {lock.describe(err.holder)}", flush=True)
+                    announced[run.name] = err.holder
+                continue
+            with guard:
+                if finished(run):  # by another process since the check above
+                    continue
+                worked = True
+                count = sum(map(finished, runs))
+                print(f"{run.name}: starting ({count} of {len(runs)} runs finished)", flush=True)
+                mark = execute(run)
+            count = sum(map(finished, runs))
+            elapsed = time.perf_counter() - start
+            eta = elapsed / (count - finished_before) * (len(runs) - count)
+            print(
+                f"{run.name} done: train {mark['train_s']:.0f} s, evaluation "
+                f"{mark['eval_s']:.0f} s; {count} of {len(runs)} runs finished; elapsed "
+                f"{_clock(elapsed)}, eta {_clock(eta)}",
+                flush=True,
+            )
+        if not held or not wait:
+            return held
+        if not worked:
+            if set(held) != waiting_for:
+                waiting_for = set(held)
+                print(
+                    f"waiting for the other processes to finish {', '.join(held)}; looking "
+                    f"again every {POLL_SECONDS:.0f} s",
+                    flush=True,
+                )
+            time.sleep(POLL_SECONDS)
+
+
+def run_suite(
+    suite_name, out, *, scale="cpu", seeds=None, only=None, overrides=(), wait=True
+) -> dict:
+    """Executes the suite's unfinished runs beside any other process on `out`
+    (`work_through`), then writes the report; returns the report."""
     out = pathlib.Path(out)
     requested = settings_for(suite_name, scale=scale, seeds=seeds, only=only, overrides=overrides)
     settings = record_settings(out, requested)
@@ -334,18 +417,17 @@ def run_suite(suite_name, out, *, scale="cpu", seeds=None, only=None, overrides=
     print(
         f"suite: {len(runs)} runs, {len(runs) - len(todo)} finished, {len(todo)} to do", flush=True
     )
-    started = time.perf_counter()
-    for index, run in enumerate(todo):
-        print(f"[{index + 1}/{len(todo)}] {run.name}", flush=True)
-        timing = execute(run)
-        elapsed = time.perf_counter() - started
-        eta = elapsed / (index + 1) * (len(todo) - index - 1)
+    held = work_through(runs, wait=wait)
+    report = write_report(out)
+    if held:
         print(
-            f"[{index + 1}/{len(todo)}] {run.name} done: train {timing['train_s']:.0f} s, "
-            f"evaluation {timing['eval_s']:.0f} s; elapsed {_clock(elapsed)}, eta {_clock(eta)}",
+            "left to the processes that hold them: "
+            + "; ".join(f"{name} ({lock.describe(holder)})" for name, holder in held.items())
+            + ". The process that finishes the last run writes the whole report; "
+            f"python -m vtjax.suite report {out} rebuilds it at any time",
             flush=True,
         )
-    return write_report(out)
+    return report
 
 
 # --------------------------------------------------------------------------------------------
@@ -405,10 +487,7 @@ def per_step_cells(reports: list[dict], method: str, metric: str, step: int) -> 
 
 
 def collect(out: pathlib.Path) -> tuple[dict, list[Run], dict]:
-    path = out / "suite.json"
-    if not path.is_file():
-        raise SuiteError(f"{out} holds no suite run (no suite.json): run python -m vtjax.suite run")
-    settings = json.loads(path.read_text())
+    settings = json.loads(_settings_file(out).read_text())
     runs = plan(settings, out)
     scores: dict = {}
     for run in runs:
@@ -503,9 +582,25 @@ def protocol_checks(suite: dict, scores: dict) -> dict | None:
     return out
 
 
+def _settings_file(out: pathlib.Path) -> pathlib.Path:
+    path = out / "suite.json"
+    if not path.is_file():
+        raise SuiteError(f"{out} holds no suite run (no suite.json): run python -m vtjax.suite run")
+    return path
+
+
 def write_report(out: pathlib.Path) -> dict:
-    """Rebuilds OUT/report/ (tables.md, tables.json, findings.md, figures) from finished runs."""
+    """Rebuilds OUT/report/ (tables.md, tables.json, findings.md, figures) from finished runs,
+    holding OUT's shared lock from reading the runs to the last file: of processes that report
+    on one folder at once, the later one reads every run the earlier one read, and its report
+    replaces the other's whole."""
     out = pathlib.Path(out)
+    _settings_file(out)
+    with lock.exclusive(out / SHARED_LOCK):
+        return _write_report(out)
+
+
+def _write_report(out: pathlib.Path) -> dict:
     settings, runs, scores = collect(out)
     runs = distinct(runs)
     suite = settings["suite"]
@@ -535,16 +630,16 @@ def write_report(out: pathlib.Path) -> dict:
     }
     folder = out / "report"
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / "tables.json").write_text(json.dumps(report, indent=1))
-    (folder / "tables.md").write_text(tables_markdown(report))
-    (folder / "findings.md").write_text(findings_markdown(report))
+    run_lib.write_atomically(folder / "tables.json", json.dumps(report, indent=1))
+    run_lib.write_atomically(folder / "tables.md", tables_markdown(report))
+    run_lib.write_atomically(folder / "findings.md", findings_markdown(report))
     for group in groups:
         if suite["groups"][group].get("figure"):
             plot_group(folder / f"{suite['groups'][group]['figure']}.png", suite, group, scores)
     timings = {
         run.name: json.loads((run.workdir / DONE).read_text()) for run in runs if finished(run)
     }
-    (folder / "timing.json").write_text(json.dumps(timings, indent=1))
+    run_lib.write_atomically(folder / "timing.json", json.dumps(timings, indent=1))
     print(f"wrote {folder}/ ({len(runs) - len(missing)} of {len(runs)} runs finished)")
     return report
 
@@ -754,6 +849,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         metavar="SECTION.KEY=VALUE",
         help="override a field of every config, e.g. --set train.steps=100",
     )
+    run.add_argument(
+        "--no-wait",
+        action="store_true",
+        help="once other processes on --out hold all the unfinished runs, report and exit "
+        "instead of waiting for them (docs/experiments.md: several processes on one folder)",
+    )
     report = sub.add_parser("report", help="rebuild OUT/report/ from the finished runs")
     report.add_argument("out", help="the folder of a suite run")
     return parser.parse_args(argv)
@@ -780,10 +881,14 @@ def main(argv: list[str] | None = None) -> int:
             seeds=seeds,
             only=_list(args.only),
             overrides=args.set,
+            wait=not args.no_wait,
         )
-    except (SuiteError, config_lib.ConfigError, training.RunDirError, data.DataError) as err:
+    except (SuiteError, *run_lib.USER_ERRORS) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except training.NonFiniteLoss as err:  # as train.py reports it
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted: rerun the same command to continue", file=sys.stderr)
         return 130
