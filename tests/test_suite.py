@@ -13,6 +13,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import pytest
@@ -309,3 +310,23 @@ def test_a_run_with_no_intact_checkpoint_stops_the_suite_with_one_error_line(str
     errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
     assert len(errors) == 1 and "no intact checkpoint" in errors[0], result.stderr
     assert not (first.workdir / suite.DONE).exists()
+
+
+def test_processes_starting_together_record_every_ones_seeds(tmp_path):
+    """suite.json is read, merged and written under OUT's shared lock: of 16 starts at once, each
+    adding its own seed, none is lost (threads take the flock on their own open files, as
+    processes do)."""
+    settings = suite.settings_for("ci", scale="cpu", seeds=None, only=None, overrides=[])
+    barrier = threading.Barrier(16)
+
+    def start(seed: int) -> None:
+        barrier.wait()
+        suite.record_settings(tmp_path, {**settings, "seeds": [seed]})
+
+    threads = [threading.Thread(target=start, args=(100 + k,)) for k in range(16)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    recorded = json.loads((tmp_path / "suite.json").read_text())
+    assert sorted(recorded["seeds"]) == list(range(100, 116))
