@@ -21,7 +21,8 @@ MODALITIES = ("vision", "tactile")
 CONDITIONS = ("none", *MODALITIES)
 FUSIONS = ("concat", "conv", "convlstm_cbam")
 SCHEDULES = ("none", "finn")
-SYNTH_OBJECTS = ("screw", "ball", "mixed")
+SYNTH_OBJECTS = ("screw", "ball", "mixed", "roll_out", "approach")  # vtjax.data.synth.OBJECT_MIXES
+SYNTH_FRAMINGS = ("interaction", "wide")  # vtjax.data.synth_physics.FRAMINGS
 COMPUTE_DTYPES = ("float32", "bfloat16")
 
 
@@ -49,7 +50,10 @@ class DataConfig:
     `occlusion_box` is `(y0, x0, y1, x1)` in fractions of the frame; empty means the per-frame
     contact box from `state.csv`. `action_form` is what the model is fed of the recorded
     actions: "pose" (the paper's end-effector pose) or "displacement" (its change since the
-    previous frame; docs/model.md says why).
+    previous frame; docs/model.md says why). `windows` = "before_contact" keeps only the
+    windows whose first frame has no contact and which contain a contact onset (state.csv's
+    `contact` column); `synthetic_framing` is the built-in data's camera framing
+    (docs/data-format.md, section 5).
     """
 
     root: str = _marked("", HOST)
@@ -62,11 +66,13 @@ class DataConfig:
     occlude: bool = False
     occlusion_box: tuple[float, ...] = ()
     action_form: str = _marked("pose", HOST)
+    windows: str = _marked("all", HOST)
     prefetch: int = _marked(2, BOOKKEEPING)
     synthetic_dir: str = _marked("data/synthetic", HOST)
     synthetic_trials: int = _marked(60, HOST)
     synthetic_objects: str = _marked("screw", HOST)
     synthetic_seed: int = _marked(0, HOST)
+    synthetic_framing: str = _marked("interaction", HOST)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -259,7 +265,17 @@ def validate(config: Config) -> None:
         d.synthetic_objects in SYNTH_OBJECTS,
         f"data.synthetic_objects={d.synthetic_objects!r}: choose one of {SYNTH_OBJECTS}",
     )
+    _fail(
+        d.synthetic_framing in SYNTH_FRAMINGS,
+        f"data.synthetic_framing={d.synthetic_framing!r}: choose one of {SYNTH_FRAMINGS}",
+    )
     _fail(d.synthetic_trials >= 1, "data.synthetic_trials must be >= 1")
+    from vtjax.data.pipeline import WINDOW_SELECTIONS
+
+    _fail(
+        d.windows in WINDOW_SELECTIONS,
+        f"data.windows={d.windows!r}: choose one of {WINDOW_SELECTIONS}",
+    )
     _fail(t.steps >= 0, "train.steps must be >= 0")
     _fail(t.batch_size >= 1, "train.batch_size must be >= 1")
     _fail(t.learning_rate > 0, "train.learning_rate must be > 0")

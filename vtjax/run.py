@@ -218,7 +218,12 @@ def dataset_root(config: Config) -> pathlib.Path:
         return pathlib.Path(d.root)
     return pathlib.Path(
         data.ensure_synthetic(
-            d.synthetic_dir, d.synthetic_objects, d.synthetic_trials, d.image_size, d.synthetic_seed
+            d.synthetic_dir,
+            d.synthetic_objects,
+            d.synthetic_trials,
+            d.image_size,
+            d.synthetic_seed,
+            framing=d.synthetic_framing,
         )
     )
 
@@ -282,14 +287,16 @@ def _iterator(config: Config, run_data: RunData, split_name: str, **kwargs) -> d
     names = run_data.splits[split_name]
     d = config.data
     starts = [
-        data.window_starts(run_data.dataset.trials[n].n_frames, d.seq_len, d.stride) for n in names
+        data.select_starts(run_data.dataset.trials[n], d.seq_len, d.stride, d.windows)
+        for n in names
     ]
     windows = sum(map(len, starts))
     key = "train.batch_size" if split_name == "train" and kwargs["shuffle"] else "eval.batch_size"
     if kwargs["drop_remainder"] and kwargs["batch_size"] > windows:
         raise data.DataError(
             f"{key}={kwargs['batch_size']}: the {split_name} split has only {windows} windows "
-            f"({len(names)} trials, data.seq_len={d.seq_len}, data.stride={d.stride}); lower "
+            f"({len(names)} trials, data.seq_len={d.seq_len}, data.stride={d.stride}, "
+            f"data.windows={d.windows}); lower "
             f"{key} to at most {windows}, or lower data.stride or data.seq_len for more windows"
         )
     try:
@@ -301,6 +308,7 @@ def _iterator(config: Config, run_data: RunData, split_name: str, **kwargs) -> d
             stride=d.stride,
             occlusion=occlusion_setting(config),
             prefetch=d.prefetch,
+            windows=d.windows,
             **kwargs,
         )
     except ValueError as err:

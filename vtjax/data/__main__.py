@@ -16,6 +16,7 @@ import numpy as np
 
 from .format import DataError, load_dataset, validate
 from .synth import DEFAULT_TRIALS, OBJECT_MIXES, synthesize
+from .synth_physics import FRAMINGS
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -50,6 +51,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
         split=tuple(args.split),
         workers=args.workers,
         progress=not args.quiet,
+        framing=args.framing,
     )
     print(f"wrote {out}")
     return 0
@@ -98,6 +100,12 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", type=positive, default=40)
     s.add_argument("--fps", type=float, default=20.0)
     s.add_argument("--split", type=float, nargs=3, default=(40, 15, 5), metavar=("TR", "VA", "TE"))
+    s.add_argument(
+        "--framing",
+        choices=FRAMINGS,
+        default="interaction",
+        help="camera framed on each trial's push (default), or the fixed wide view of version 2",
+    )
     s.add_argument("--workers", type=positive, default=1, help="processes (default 1)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_synth)

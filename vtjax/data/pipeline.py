@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .format import DataError, Dataset, read_splits
+from .format import DataError, Dataset, Trial, read_splits
 
 PAPER_SPLIT = (40, 15, 5)
 SPLIT_NAMES = ("train", "val", "test")
@@ -143,6 +143,31 @@ def window_starts(n_frames: int, seq_len: int, stride: int = 1) -> list[int]:
     return list(range(0, n_frames - seq_len + 1, stride))
 
 
+WINDOW_SELECTIONS = ("all", "before_contact")
+
+
+def select_starts(trial: Trial, seq_len: int, stride: int = 1, windows: str = "all") -> list[int]:
+    """First frames of the windows of `trial` that `windows` keeps.
+
+    "all": every window (`window_starts`). "before_contact": only windows whose first frame has
+    no contact and that contain a contact onset, read from state.csv's `contact` column (1 in
+    contact): the windows where the approach seen in the first frames times the onset.
+    """
+    if windows not in WINDOW_SELECTIONS:
+        raise ValueError(f"windows={windows!r}: choose one of {WINDOW_SELECTIONS}")
+    starts = window_starts(trial.n_frames, seq_len, stride)
+    if windows == "all":
+        return starts
+    if trial.state is None or "contact" not in trial.state:
+        raise DataError(
+            f"{trial.name}: state.csv has no 'contact' column, which data.windows="
+            f"'before_contact' reads to find contact onsets. Fix: add a per-frame 'contact' "
+            "column to state.csv (1 in contact, 0 not), or set data.windows=all"
+        )
+    touching = np.nan_to_num(np.asarray(trial.state["contact"], dtype=np.float64)) > 0.5
+    return [s for s in starts if not touching[s] and touching[s + 1 : s + seq_len].any()]
+
+
 def box_mask(box: Sequence[float], height: int, width: int) -> np.ndarray:
     """[H, W] float32, 1 on every pixel that the (y0, x0, y1, x1) fraction box touches."""
     y0, x0, y1, x1 = box
@@ -180,6 +205,8 @@ class WindowIterator:
     they see exactly the batches of a one-process run (a smaller last batch may leave a process
     fewer rows, or none).
 
+    ``windows`` picks the windows of each trial (`select_starts`: "all" or "before_contact").
+
     ``get_state()`` returns {"epoch", "position"} of the next global batch to be consumed; after
     ``set_state`` the iterator yields exactly what an uninterrupted one would, on any number of
     processes. A background thread prepares up to ``prefetch`` batches ahead in the same order
@@ -200,6 +227,7 @@ class WindowIterator:
         drop_remainder: bool = True,
         occlusion=None,
         prefetch: int = 2,
+        windows: str = "all",
         process_index: int = 0,
         process_count: int = 1,
     ):
@@ -237,7 +265,7 @@ class WindowIterator:
             [
                 (i, s)
                 for i, t in enumerate(self.trials)
-                for s in window_starts(t.n_frames, seq_len, stride)
+                for s in select_starts(t, seq_len, stride, windows)
             ],
             dtype=np.int64,
         ).reshape(-1, 2)

@@ -25,14 +25,21 @@ from .format import FORMAT_VERSION, DataError
 from .pipeline import PAPER_SPLIT, split_counts, split_names
 
 GENERATOR = "vtjax-synth"
-GENERATOR_VERSION = 2  # 2: per-frame noise scaled to the output size
-# Object mixes: the paper's subset (screws), balls only, and its full 250-trial set.
+# 2: per-frame noise scaled to the output size. 3: the camera framed on each trial's interaction
+# (framing "wide" draws and renders exactly version 2), the positive-control scenes.
+GENERATOR_VERSION = 3
+# Object mixes: the paper's subset (screws), balls only, and its full 250-trial set; then the two
+# positive controls (docs/data-format.md section 5.3), scenes of their own.
 OBJECT_MIXES = {
     "screw": {"screw": 1},
     "ball": {"ball_small": 1, "ball_medium": 1, "ball_large": 1},
     "mixed": {"screw": 100, "ball_small": 50, "ball_medium": 50, "ball_large": 50},
+    "roll_out": {"ball_small": 1, "ball_medium": 1, "ball_large": 1},
+    "approach": {"screw": 100, "ball_small": 50, "ball_medium": 50, "ball_large": 50},
 }
-DEFAULT_TRIALS = {"screw": 60, "ball": 150, "mixed": 250}
+DEFAULT_TRIALS = {"screw": 60, "ball": 150, "mixed": 250, "roll_out": 60, "approach": 60}
+VARIANT_OF = {"roll_out": "roll_out", "approach": "approach"}  # mix -> scene; others "push"
+X_PUSHES = (("x", 1), ("x", -1))  # the controls push across the image
 ACTION_NAMES = ["x", "y", "z", "rx", "ry", "rz"]
 STATE_COLUMNS = {  # column -> unit / meaning, recorded in dataset.json
     "finger_speed": "m/s, DIGIT speed along the push",
@@ -61,8 +68,9 @@ def trial_plan(objects: str, trials: int, seed: int) -> list[tuple[str, str, int
         raise ValueError(f"objects must be one of {sorted(OBJECT_MIXES)}, not {objects!r}")
     mix = OBJECT_MIXES[objects]
     counts = split_counts(trials, list(mix.values()))
+    directions = X_PUSHES if objects in VARIANT_OF else physics.DIRECTIONS
     plan = [
-        (kind, *physics.DIRECTIONS[i % len(physics.DIRECTIONS)])
+        (kind, *directions[i % len(directions)])
         for kind, count in zip(mix, counts, strict=True)
         for i in range(count)
     ]
@@ -120,14 +128,19 @@ def simulate_trial(
     frames: int = 40,
     fps: float = 20.0,
     overrides: dict | None = None,
+    framing: str = "interaction",
+    variant: str = "push",
 ) -> tuple[dict, dict, dict, tuple]:
     """Parameters, simulated state and kinematics of one trial, without rendering.
 
     Also returns the two random streams the tactile and vision renderers draw their noise from.
-    Trial ``index`` of dataset ``seed`` always gets the same streams.
+    Trial ``index`` of dataset ``seed`` always gets the same streams. ``framing`` and
+    ``variant``: see `synth_physics.sample_params`.
     """
     streams = [np.random.default_rng(s) for s in np.random.SeedSequence([seed, index]).spawn(4)]
-    params = physics.sample_params(streams[0], kind, axis, direction, frames)
+    params = physics.sample_params(
+        streams[0], kind, axis, direction, frames, framing=framing, variant=variant, fps=fps
+    )
     if overrides:
         params = merge(params, overrides)
     sim = physics.simulate(params, frames, fps, streams[1])
@@ -145,16 +158,19 @@ def generate_trial(
     frames: int = 40,
     fps: float = 20.0,
     overrides: dict | None = None,
+    framing: str = "interaction",
+    variant: str = "push",
 ) -> dict:
     """Render one trial in memory.
 
     Returns vision, tactile [T, size, size, 3] uint8 RGB, tactile_ref [size, size, 3] uint8,
     actions [T, 6] float64, t [T] float64, state (column -> [T] float64), params (every sampled
     parameter), sim and kin (the simulated state, for tests). ``overrides`` is merged over the
-    sampled parameters (tests pin nuisance factors with it).
+    sampled parameters (tests pin nuisance factors with it). ``framing`` and ``variant``: see
+    `synth_physics.sample_params`.
     """
     params, sim, kin, (t_rng, v_rng) = simulate_trial(
-        index, kind, axis, direction, seed, frames, fps, overrides
+        index, kind, axis, direction, seed, frames, fps, overrides, framing, variant
     )
     t_params, cam_params = params["tactile"], params["camera"]
     bg = tactile.background(size, t_params)
@@ -254,6 +270,8 @@ def _render_and_write(job: tuple) -> str:
         config["size"],
         config["frames"],
         config["fps"],
+        framing=config["framing"],
+        variant=VARIANT_OF.get(config["objects"], "push"),
     )
     obj = trial["params"]["object"]
     meta = {
@@ -290,7 +308,14 @@ def dataset_meta(config: dict) -> dict:
         "vision": {
             "source_resolution": [size, size],
             "color_order": "RGB",
-            "camera": "side webcam, 640x480 optics squashed to a square, looking along +y",
+            "camera": (
+                "side webcam, 640x480 optics squashed to a square, looking along +y, "
+                + (
+                    "framed on each trial's interaction"
+                    if config["framing"] == "interaction"
+                    else "a fixed wide view of the workspace"
+                )
+            ),
         },
         "tactile": {
             "sensor": "DIGIT (synthetic)",
@@ -330,12 +355,19 @@ def synthesize(
     split=PAPER_SPLIT,
     workers: int = 1,
     progress: bool = True,
+    framing: str = "interaction",
 ) -> Path:
     """Write a synthetic dataset (dataset.json, splits.json, trial_NNN/ folders) to out_dir.
 
     trials defaults to 60 for "screw" (the paper's subset), 150 for "ball" and 250 for "mixed"
-    (100 screws and 50 balls of each of three sizes). Same arguments -> byte-identical files.
+    (100 screws and 50 balls of each of three sizes), 60 for the controls "roll_out" and
+    "approach". framing: "interaction" (the camera framed on each trial's push) or "wide"
+    (generator version 2's fixed view). Same arguments -> byte-identical files.
     """
+    if objects not in OBJECT_MIXES:
+        raise ValueError(f"objects must be one of {sorted(OBJECT_MIXES)}, not {objects!r}")
+    if framing not in physics.FRAMINGS:
+        raise ValueError(f"framing must be one of {physics.FRAMINGS}, not {framing!r}")
     trials = DEFAULT_TRIALS[objects] if trials is None else int(trials)
     if trials < 1 or size < 8 or frames < 2:
         raise ValueError("need trials >= 1, size >= 8 and frames >= 2")
@@ -348,6 +380,7 @@ def synthesize(
         "frames": int(frames),
         "fps": float(fps),
         "split": [float(s) for s in split],
+        "framing": framing,
     }
     meta = dataset_meta(config)
     check_target(out, meta)
@@ -396,6 +429,7 @@ def ensure_synthetic(
     fps: float = 20.0,
     workers: int = 1,
     progress: bool = True,
+    framing: str = "interaction",
 ) -> Path:
     """Path of a cached synthetic dataset with these settings, generating it on first use.
 
@@ -403,7 +437,7 @@ def ensure_synthetic(
     a half-written dataset that later calls would take for complete.
     """
     trials = DEFAULT_TRIALS[objects] if trials is None else int(trials)
-    settings = f"{objects}-{trials}t-{size}px-{frames}f-{fps:g}fps-seed{seed}"
+    settings = f"{objects}-{framing}-{trials}t-{size}px-{frames}f-{fps:g}fps-seed{seed}"
     name = f"synth-v{GENERATOR_VERSION}-{settings}"
     path = Path(cache_dir) / name
     if path.is_dir():
@@ -411,7 +445,9 @@ def ensure_synthetic(
     tmp = Path(cache_dir) / f".{name}.tmp{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
-    synthesize(tmp, trials, objects, size, seed, frames, fps, PAPER_SPLIT, workers, progress)
+    synthesize(
+        tmp, trials, objects, size, seed, frames, fps, PAPER_SPLIT, workers, progress, framing
+    )
     try:
         tmp.rename(path)
     except OSError:  # another process finished the same dataset first

@@ -23,6 +23,12 @@ FIRST_CHANGE_FRAME = 6  # mid-trial speed changes start after the 4-frame traini
 U_SAMPLES = np.linspace(
     -GEL_W_MM / 2, GEL_W_MM / 2, 81
 )  # where the screw's nearest point is sought
+FOCAL_PX = 600.0  # the webcam's focal length on its 640 x 480 sensor
+FRAME_SHARE = 0.85  # the planned interaction fills this share of the frame (framing "interaction")
+FRAMED_TRAVEL_MAX = 0.045  # m: planned travel cap of framed pushes, so that they stay zoomed in
+ROLL_OUT_A_ROLL = (0.05, 1.2)  # m/s^2, log-uniform: the roll_out scene's hidden deceleration
+ROLL_OUT_ALLOWANCE = 0.05  # m framed ahead of the roll_out push for the ball rolling on
+APPROACH_GAP_MM = (4.0, 30.0)  # the approach scene's gap ahead of the gel
 WORKSPACE_X = (0.37, 0.63)  # what the side camera sees well along x
 WORKSPACE_Y = (-0.09, 0.13)  # and along its depth axis y
 BALL_SIZES = {"small": (15.0, 20.0), "medium": (20.0, 25.0), "large": (25.0, 30.0)}
@@ -121,11 +127,27 @@ def sample_motion(rng: np.random.Generator, frames: int) -> dict:
     return motion
 
 
-def sample_params(rng: np.random.Generator, kind: str, axis: str, direction: int, frames: int):
+def sample_params(
+    rng: np.random.Generator,
+    kind: str,
+    axis: str,
+    direction: int,
+    frames: int,
+    framing: str = "interaction",
+    variant: str = "push",
+    fps: float = 20.0,
+):
     """Every random choice of one trial, as a JSON-able dict (stored in meta.json).
 
-    kind: "screw" or "ball_small" / "ball_medium" / "ball_large".
+    kind: "screw" or "ball_small" / "ball_medium" / "ball_large". framing: "interaction" (the
+    camera framed on this trial's planned push, FRAMINGS) or "wide" (the fixed side view of
+    generator version 2: with variant "push" it draws exactly the version-2 parameters). variant:
+    "push" or a positive-control scene of VARIANTS (docs/data-format.md section 5).
     """
+    if framing not in FRAMINGS:
+        raise ValueError(f"framing must be one of {FRAMINGS}, not {framing!r}")
+    if variant not in VARIANTS:
+        raise ValueError(f"variant must be one of {sorted(VARIANTS)}, not {variant!r}")
     obj = sample_object(rng, kind)
     motion = sample_motion(rng, frames)
     contact = {
@@ -138,6 +160,7 @@ def sample_params(rng: np.random.Generator, kind: str, axis: str, direction: int
         contact["gel_bottom_mm"] = uniform(rng, 1.0, min(3.0, obj["radius_mm"] - 0.5))
     else:
         contact["gel_centre_above_equator_mm"] = uniform(rng, -1.0, 1.0)
+    VARIANTS[variant](rng, obj, motion, contact, framing)
     start = sample_start(rng, axis, direction, motion, contact, obj)
     camera = {
         "eye": [base + uniform(rng, -0.01, 0.01) for base in (0.50, -0.30, 0.13)],
@@ -150,7 +173,7 @@ def sample_params(rng: np.random.Generator, kind: str, axis: str, direction: int
         "light_elevation_deg": uniform(rng, 50.0, 70.0),
         "noise": 2.0,
     }
-    scene = {
+    look = {
         "table": str(rng.choice(["wood", "grey", "white"])),
         "table_waves": [
             [uniform(rng, 0, 2 * math.pi), uniform(rng, 60.0, 200.0), uniform(rng, 0, 2 * math.pi)]
@@ -166,7 +189,7 @@ def sample_params(rng: np.random.Generator, kind: str, axis: str, direction: int
         "noise": uniform(rng, 1.5, 3.5),
         "pattern_seed": int(rng.integers(0, 2**31 - 1)),
     }
-    return {
+    params = {
         "object": obj,
         "axis": axis,
         "direction": direction,
@@ -174,8 +197,134 @@ def sample_params(rng: np.random.Generator, kind: str, axis: str, direction: int
         "motion": motion,
         "contact": contact,
         "camera": camera,
-        "scene": scene,
+        "scene": look,
         "tactile": tactile,
+    }
+    if framing == "interaction":
+        # Drawn last, so that the "wide" framing keeps every earlier draw of version 2.
+        params["camera"] = frame_interaction(rng, params, frames, fps, variant)
+    if variant != "push":
+        params["variant"] = variant
+    return params
+
+
+def log_uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
+    return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
+
+
+def vary_push(rng, obj: dict, motion: dict, contact: dict, framing: str) -> None:
+    """The paper's pushes. Framed on the interaction, the planned travel is capped so that the
+    zoomed camera keeps the whole push in view; the wide view keeps version 2's 4-15 cm."""
+    if framing == "interaction":
+        motion["travel"] = min(motion["travel"], FRAMED_TRAVEL_MAX)
+
+
+def vary_roll_out(rng, obj: dict, motion: dict, contact: dict, framing: str) -> None:
+    """Positive control touch -> vision: a ball in contact from the first frames, pushed fast
+    along x, and the finger stopping hard after the context in every trial. The ball separates
+    and rolls out a distance that its rolling deceleration a_roll sets: drawn log-uniformly and
+    independently of everything vision and action show, and felt during the push as the gel's
+    indentation (0.25 + 1.2 a_roll mm)."""
+    if obj["kind"] != "ball":
+        raise ValueError("the roll_out scene pushes balls: use a ball kind")
+    contact["gap_mm"] = uniform(rng, 0.0, 3.0)
+    motion.update(
+        start_delay_frames=int(rng.integers(0, 3)),
+        accel=uniform(rng, 0.6, 1.2),
+        cruise=uniform(rng, 0.05, 0.08),
+        travel=0.10,
+        brake=uniform(rng, 2.0, 3.0),
+    )
+    motion["change"] = {
+        "frame": int(rng.integers(FIRST_CHANGE_FRAME, FIRST_CHANGE_FRAME + 5)),
+        "kind": "stop",
+        "factor": 0.0,
+        "rate": motion["brake"],  # harder than any a_roll: the ball always separates
+        "pause_frames": 0,
+    }
+    obj["a_roll"] = log_uniform(rng, *ROLL_OUT_A_ROLL)
+
+
+def vary_approach(rng, obj: dict, motion: dict, contact: dict, framing: str) -> None:
+    """Positive control vision -> touch: a steady approach from a gap of 4-30 mm along x, so
+    that contact begins at a frame the actions do not tell (the gap is seen, not commanded)."""
+    contact["gap_mm"] = uniform(rng, *APPROACH_GAP_MM)
+    motion["cruise"] = uniform(rng, 0.025, 0.05)
+    motion["travel"] = contact["gap_mm"] / 1000.0 + uniform(rng, 0.02, 0.04)
+    motion["change"] = None
+
+
+VARIANTS = {"push": vary_push, "roll_out": vary_roll_out, "approach": vary_approach}
+FRAMINGS = ("interaction", "wide")
+
+
+def planned_finger_travel(motion: dict, frames: int, fps: float) -> float:
+    """How far (m) the finger's commanded profile takes it by the last frame, object aside."""
+    dt = 1.0 / (fps * SUBSTEPS)
+    s = v = 0.0
+    for step in range((frames - 1) * SUBSTEPS):
+        target, rate = finger_speed_target((step + 1) * dt, s, v, motion, fps)
+        v += float(np.clip(target - v, -rate * dt, rate * dt))
+        s += v * dt
+    return s
+
+
+def interaction_box(params: dict, frames: int, fps: float, variant: str) -> tuple:
+    """The planned interaction in the world: (centre [3], extent along x, along y, height) in m.
+
+    Along the push it runs from the back of the bracket at the start to the object's far side at
+    the end of the finger's planned travel (plus ROLL_OUT_ALLOWANCE for a ball rolling out);
+    across it, the bracket's width or the object's; upwards, the object or the DIGIT, whichever
+    is taller. It uses no hidden parameter, so the framing tells nothing the images do not.
+    """
+    obj, contact = params["object"], params["contact"]
+    n, _, _ = push_axes(params["axis"], params["direction"])
+    travel = planned_finger_travel(params["motion"], frames, fps)
+    gap = contact["gap_mm"] / 1000.0
+    if obj["kind"] == "ball":
+        depth = across = height = 2 * obj["radius_mm"] / 1000.0
+    else:
+        depth = height = 2 * obj["head_radius_mm"] / 1000.0
+        across = obj["length_mm"] / 1000.0
+    across = max(2 * MOUNT_HALF[1], across + 2 * abs(contact["offset_mm"]) / 1000.0)
+    back = -(BODY_HALF[0] + 2 * MOUNT_HALF[0])
+    front = BODY_HALF[0] + gap + depth + max(travel - gap, 0.0)
+    front += ROLL_OUT_ALLOWANCE if variant == "roll_out" else 0.0
+    height = max(height, gel_centre_z(params) + BODY_HALF[2]) + 0.005
+    centre = np.array([*params["start"], height / 2]) + n * (back + front) / 2
+    along = front - back
+    ext_x, ext_y = (along, across) if params["axis"] == "x" else (across, along)
+    return centre, ext_x, ext_y, height
+
+
+def frame_interaction(rng, params: dict, frames: int, fps: float, variant: str) -> dict:
+    """The camera dict of the "interaction" framing: aimed at the planned interaction box,
+    from a viewpoint drawn per trial (azimuth about the +y view, elevation, roll, zoom), at the
+    distance where the box's near face fills FRAME_SHARE of the 640 x 480 frame's width or
+    height (the camera looks along +y: x is across the image, y its depth).
+
+    Exposure, white balance and light come from the shared draws of the camera dict."""
+    view = {
+        "azimuth_deg": uniform(rng, -10.0, 10.0),
+        "elevation_deg": uniform(rng, 15.0, 28.0),
+        "aim_jitter": [uniform(rng, -0.05, 0.05) for _ in range(3)],
+    }
+    roll_deg, zoom = uniform(rng, -3.0, 3.0), uniform(rng, 0.9, 1.1)
+    centre, ext_x, ext_y, height = interaction_box(params, frames, fps, variant)
+    target = centre + np.asarray(view["aim_jitter"]) * [ext_x, ext_y, height]
+    fit = FOCAL_PX * max(ext_x / (FRAME_SHARE * 640), height / (FRAME_SHARE * 480))
+    distance = fit + ext_y / 2
+    az, el = math.radians(view["azimuth_deg"]), math.radians(view["elevation_deg"])
+    forward = np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), -math.sin(el)])
+    eye = target - distance * forward
+    view.update(distance_m=float(distance), extent_m=[float(ext_x), float(ext_y), float(height)])
+    return {
+        **params["camera"],
+        "eye": [float(c) for c in eye],
+        "target": [float(c) for c in target],
+        "roll_deg": roll_deg,
+        "focal_scale": zoom,
+        "framing": view,
     }
 
 

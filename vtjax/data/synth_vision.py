@@ -298,21 +298,10 @@ def albedo_and_spec(prim: Prim, p: np.ndarray, params: dict, kin: dict, k: int):
     return ones * np.asarray(color), (ks, exponent)
 
 
-def render_frame(
-    camera: Camera,
-    rays: np.ndarray,
-    static: Static,
-    prims: list[Prim],
-    params: dict,
-    kin: dict,
-    k: int,
-    light: np.ndarray,
-) -> tuple[np.ndarray, float]:
-    """Linear colour [n, n, 3] float32 of frame k, and the object's visible fraction.
-
-    The visible fraction counts object pixels that are nearest among all surfaces, over those
-    where the object is in front of the static scene (i.e. would be seen without the finger).
-    """
+def id_buffer(camera: Camera, rays: np.ndarray, static: Static, prims: list[Prim]) -> tuple:
+    """Nearest surface per pixel at internal size n: (ray distance [n, n] float32, primitive index
+    [n, n] int16 (-1: the static table or wall), screen box of each primitive, and the count of
+    pixels where the object is in front of the static scene, finger or not)."""
     zbuf = static.t.copy()
     ids = np.full(zbuf.shape, -1, dtype=np.int16)
     boxes = []
@@ -329,6 +318,25 @@ def render_frame(
         win = t < sub
         sub[win] = t[win]
         ids[r0:r1, c0:c1][win] = index
+    return zbuf, ids, boxes, object_total
+
+
+def render_frame(
+    camera: Camera,
+    rays: np.ndarray,
+    static: Static,
+    prims: list[Prim],
+    params: dict,
+    kin: dict,
+    k: int,
+    light: np.ndarray,
+) -> tuple[np.ndarray, float]:
+    """Linear colour [n, n, 3] float32 of frame k, and the object's visible fraction.
+
+    The visible fraction counts object pixels that are nearest among all surfaces, over those
+    where the object is in front of the static scene (i.e. would be seen without the finger).
+    """
+    zbuf, ids, boxes, object_total = id_buffer(camera, rays, static, prims)
     color = static.color.copy()
     for index, (prim, (r0, r1, c0, c1)) in enumerate(zip(prims, boxes, strict=True)):
         if r1 <= r0 or c1 <= c0:
