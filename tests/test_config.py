@@ -47,8 +47,10 @@ def test_the_paper_experiments_are_all_present():
     assert {c.model.fusion for c in cpu.values()} == {"concat", "conv", "convlstm_cbam"}
     assert {c.train.context_frames for c in cpu.values()} == {1, 2, 3, 4, 5}
     occluded = [c for c in cpu.values() if c.data.occlude]
-    assert {c.model.condition for c in occluded} == {"tactile", "none"}
-    assert all(not c.model.use_action for c in occluded)  # the paper drops actions there
+    # the paper drops actions there; the variant with actions comes in both conditions too
+    for use_action in (False, True):
+        conditions = {c.model.condition for c in occluded if c.model.use_action == use_action}
+        assert conditions == {"tactile", "none"}
     assert {c.data.image_size for n, c in cpu.items() if n != "quickstart"} == {64}
     assert {c.data.image_size for c in paper.values()} == {256}
     # every CPU experiment has its paper-scale twin with the same model choices

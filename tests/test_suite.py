@@ -83,11 +83,20 @@ def test_interrupted_and_rerun_suite_gives_the_report_of_an_uninterrupted_one(tm
 
 def test_suite_files_and_options_are_checked(tmp_path):
     paper, _ = suite.load_suite("paper")
-    assert set(paper["groups"]) == {"table1", "table2", "table3", "table4", "occlusion"}
+    assert set(paper["groups"]) == {
+        "table1",
+        "table2",
+        "table3",
+        "table4",
+        "occlusion",
+        "occlusion_action",
+        "control_touch_vision",
+        "control_vision_touch",
+    }
     runs = suite.plan(
         suite.settings_for("paper", scale="cpu", seeds=[0], only=None, overrides=[]), tmp_path
     )
-    assert len(runs) == 18
+    assert len(runs) == 24
     # Two names share a run exactly when their resolved configs are equal (Table 2's 4 context
     # frames is Table 1's proposed fusion); the shared run is trained once.
     for a, b in itertools.combinations(runs, 2):
@@ -98,7 +107,7 @@ def test_suite_files_and_options_are_checked(tmp_path):
         assert (a.workdir == b.workdir) == same, (a.config_name, b.config_name)
     by_name = {run.config_name: run for run in runs}
     assert by_name["context_4"].workdir == by_name["fusion_convlstm_cbam"].workdir
-    assert len(suite.distinct(runs)) == 17
+    assert len(suite.distinct(runs)) == 23
     # --only picks runs without renaming them: Table 2 alone still uses Table 1's run.
     table2 = suite.plan(
         suite.settings_for("paper", scale="cpu", seeds=[0], only=["table2"], overrides=[]),

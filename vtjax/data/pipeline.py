@@ -143,15 +143,17 @@ def window_starts(n_frames: int, seq_len: int, stride: int = 1) -> list[int]:
     return list(range(0, n_frames - seq_len + 1, stride))
 
 
-WINDOW_SELECTIONS = ("all", "before_contact")
+WINDOW_SELECTIONS = ("all", "before_contact", "before_separation")
 
 
 def select_starts(trial: Trial, seq_len: int, stride: int = 1, windows: str = "all") -> list[int]:
     """First frames of the windows of `trial` that `windows` keeps.
 
     "all": every window (`window_starts`). "before_contact": only windows whose first frame has
-    no contact and that contain a contact onset, read from state.csv's `contact` column (1 in
-    contact): the windows where the approach seen in the first frames times the onset.
+    no contact and that contain a contact onset; "before_separation": only windows whose first
+    frame is in contact and that contain a loss of contact. Both read state.csv's `contact`
+    column (1 in contact): the windows where one sense, early in the window, tells the other
+    what comes (docs/data-format.md section 4).
     """
     if windows not in WINDOW_SELECTIONS:
         raise ValueError(f"windows={windows!r}: choose one of {WINDOW_SELECTIONS}")
@@ -161,11 +163,14 @@ def select_starts(trial: Trial, seq_len: int, stride: int = 1, windows: str = "a
     if trial.state is None or "contact" not in trial.state:
         raise DataError(
             f"{trial.name}: state.csv has no 'contact' column, which data.windows="
-            f"'before_contact' reads to find contact onsets. Fix: add a per-frame 'contact' "
+            f"{windows!r} reads to find contact changes. Fix: add a per-frame 'contact' "
             "column to state.csv (1 in contact, 0 not), or set data.windows=all"
         )
     touching = np.nan_to_num(np.asarray(trial.state["contact"], dtype=np.float64)) > 0.5
-    return [s for s in starts if not touching[s] and touching[s + 1 : s + seq_len].any()]
+    onset = windows == "before_contact"  # the contact state the kept windows change to
+    return [
+        s for s in starts if touching[s] != onset and (touching[s + 1 : s + seq_len] == onset).any()
+    ]
 
 
 def box_mask(box: Sequence[float], height: int, width: int) -> np.ndarray:

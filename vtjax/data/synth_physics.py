@@ -26,8 +26,8 @@ U_SAMPLES = np.linspace(
 FOCAL_PX = 600.0  # the webcam's focal length on its 640 x 480 sensor
 FRAME_SHARE = 0.85  # the planned interaction fills this share of the frame (framing "interaction")
 FRAMED_TRAVEL_MAX = 0.045  # m: planned travel cap of framed pushes, so that they stay zoomed in
-ROLL_OUT_A_ROLL = (0.05, 1.2)  # m/s^2, log-uniform: the roll_out scene's hidden deceleration
-ROLL_OUT_ALLOWANCE = 0.05  # m framed ahead of the roll_out push for the ball rolling on
+ROLL_OUT_A_ROLL = (0.02, 0.8)  # m/s^2, log-uniform: the roll_out scene's hidden deceleration
+ROLL_OUT_ALLOWANCE = 0.06  # m framed ahead of the roll_out push for the ball rolling on
 APPROACH_GAP_MM = (4.0, 30.0)  # the approach scene's gap ahead of the gel
 WORKSPACE_X = (0.37, 0.63)  # what the side camera sees well along x
 WORKSPACE_Y = (-0.09, 0.13)  # and along its depth axis y
@@ -220,23 +220,23 @@ def vary_push(rng, obj: dict, motion: dict, contact: dict, framing: str) -> None
 
 
 def vary_roll_out(rng, obj: dict, motion: dict, contact: dict, framing: str) -> None:
-    """Positive control touch -> vision: a ball in contact from the first frames, pushed fast
-    along x, and the finger stopping hard after the context in every trial. The ball separates
-    and rolls out a distance that its rolling deceleration a_roll sets: drawn log-uniformly and
-    independently of everything vision and action show, and felt during the push as the gel's
-    indentation (0.25 + 1.2 a_roll mm)."""
+    """Positive control touch -> vision: a ball 0-3 mm ahead of the gel, pushed fast along x
+    from a start delay of 0-14 frames, and the finger stopping hard 4-7 frames later in every
+    trial. The ball separates and rolls out a distance that its rolling deceleration a_roll sets:
+    drawn log-uniformly and independently of everything vision and action show, and felt during
+    the push as the gel's indentation (0.25 + 1.2 a_roll mm)."""
     if obj["kind"] != "ball":
         raise ValueError("the roll_out scene pushes balls: use a ball kind")
     contact["gap_mm"] = uniform(rng, 0.0, 3.0)
     motion.update(
-        start_delay_frames=int(rng.integers(0, 3)),
-        accel=uniform(rng, 0.6, 1.2),
-        cruise=uniform(rng, 0.05, 0.08),
+        start_delay_frames=int(rng.integers(0, 15)),
+        accel=uniform(rng, 1.5, 2.5),
+        cruise=uniform(rng, 0.09, 0.13),
         travel=0.10,
-        brake=uniform(rng, 2.0, 3.0),
+        brake=uniform(rng, 2.5, 4.0),
     )
     motion["change"] = {
-        "frame": int(rng.integers(FIRST_CHANGE_FRAME, FIRST_CHANGE_FRAME + 5)),
+        "frame": motion["start_delay_frames"] + int(rng.integers(4, 8)),
         "kind": "stop",
         "factor": 0.0,
         "rate": motion["brake"],  # harder than any a_roll: the ball always separates
