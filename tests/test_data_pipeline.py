@@ -1,7 +1,9 @@
 """Window pipeline: splits, windows, normalisation, batches, iterator state, occlusion."""
 
+import csv
 import json
 import pathlib
+import shutil
 
 import numpy as np
 import pytest
@@ -268,3 +270,58 @@ def test_a_run_fed_poses_refuses_to_resume_on_displacements(ds, splits, stats):
         run_lib.setup_data(config, ds.root, splits, stats)
     fitted = run_lib.setup_data(config, ds.root)
     assert fitted.stats.form == "displacement"
+
+
+def contact_columns(root: pathlib.Path) -> dict[str, list[int]]:
+    """Per trial, state.csv's contact column as read with the csv module."""
+    out = {}
+    for path in sorted(root.glob("trial_*/state.csv")):
+        with path.open(newline="") as f:
+            out[path.parent.name] = [round(float(row["contact"])) for row in csv.DictReader(f)]
+    return out
+
+
+@pytest.mark.parametrize("objects", ["approach", "roll_out"])
+def test_window_selection_keeps_windows_where_contact_changes(tmp_path, objects):
+    root = tmp_path / objects
+    data.synthesize(root, trials=4, objects=objects, size=16, frames=30, seed=2, progress=False)
+    ds = data.load_dataset(root, image_size=16, min_frames=SEQ)
+    stats = data.action_stats(ds, ds.names)
+    windows = "before_contact" if objects == "approach" else "before_separation"
+    kept, total = 0, 0
+    for name, contact in contact_columns(root).items():
+        expected = []
+        for start in range(len(contact) - SEQ + 1):
+            window = contact[start : start + SEQ]
+            changes = [(window[k - 1], window[k]) for k in range(1, SEQ)]
+            if windows == "before_contact" and window[0] == 0 and (0, 1) in changes:
+                expected.append(start)
+            if windows == "before_separation" and window[0] == 1 and (1, 0) in changes:
+                expected.append(start)
+        assert data.select_starts(ds.trials[name], SEQ, 1, windows) == expected
+        kept, total = kept + len(expected), total + len(contact) - SEQ + 1
+    assert 0 < kept < total  # the scenes make such windows, and not only those
+    it = make(ds, ds.names, stats, windows=windows, shuffle=False, drop_remainder=False)
+    assert it.num_windows == kept
+    for batch in it:
+        for trial, start in zip(batch["trial"], batch["start"], strict=True):
+            assert start in data.select_starts(ds.trials[it.trial_names[trial]], SEQ, 1, windows)
+
+
+def test_window_selection_without_a_contact_column_names_the_field_and_the_fix(tmp_path, ds):
+    root = tmp_path / "recorded"
+    shutil.copytree(ds.root, root)
+    for path in root.glob("trial_*/state.csv"):
+        lines = path.read_text().splitlines()
+        column = lines[0].split(",").index("contact")
+        path.write_text(
+            "\n".join(
+                ",".join(v for j, v in enumerate(line.split(",")) if j != column) for line in lines
+            )
+            + "\n"
+        )
+    recorded = data.load_dataset(root, image_size=SIZE, min_frames=SEQ)
+    name = recorded.names[0]
+    assert data.select_starts(recorded.trials[name], SEQ) == data.window_starts(FRAMES, SEQ)
+    with pytest.raises(data.DataError, match=r"no 'contact' column.*data\.windows.*Fix:"):
+        data.select_starts(recorded.trials[name], SEQ, 1, "before_contact")

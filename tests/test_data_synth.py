@@ -171,3 +171,99 @@ def test_balls_separate_from_the_finger():
         *(trial["state"][c][free + 2] - trial["state"][c][free] for c in ("obj_x", "obj_y"))
     )
     assert moved > 1e-3
+
+
+# The object's share of the frame that docs/data-format.md section 5.1 states, per scene and kind
+# (fraction of the frame's area the object covers in frame 0, the finger aside).
+STATED_SHARE = {
+    ("push", "screw"): (0.007, 0.05),
+    ("push", "ball"): (0.03, 0.18),
+    ("roll_out", "ball"): (0.015, 0.09),
+    ("approach", "screw"): (0.005, 0.04),
+    ("approach", "ball"): (0.025, 0.14),
+}
+
+
+def object_share(params, kin, size) -> float:
+    """Share of the frame's area covered by the object at frame 0, from the renderer's ID buffer
+    of the object alone at its internal size, area-downsampled to `size`."""
+    camera = synth_vision.make_camera(params["camera"], size)
+    rays = camera.rays()
+    static = synth_vision.static_scene(
+        camera, rays, params, synth_vision.light_direction(params["camera"])
+    )
+    prims = [
+        p for p in synth_vision.scene_prims(params, kin, 0) if p.name in ("ball", "shaft", "head")
+    ]
+    covered = (synth_vision.id_buffer(camera, rays, static, prims)[1] >= 0).astype(np.float32)
+    return float(cv2.resize(covered, (size, size), interpolation=cv2.INTER_AREA).mean())
+
+
+@pytest.mark.parametrize("size", [32, 64, 256])
+def test_the_camera_framing_puts_the_object_at_the_stated_share_of_the_frame(size):
+    for objects in ("mixed", "roll_out", "approach"):
+        variant = synth.VARIANT_OF.get(objects, "push")
+        for i, plan in enumerate(synth.trial_plan(objects, 4, seed=21)):
+            params, _, kin, _ = synth.simulate_trial(i, *plan, seed=21, variant=variant)
+            kind = "screw" if plan[0] == "screw" else "ball"
+            lo, hi = STATED_SHARE[variant, kind]
+            assert lo <= object_share(params, kin, size) <= hi, (objects, i, plan)
+
+
+def test_the_interaction_framing_zooms_in_on_the_wide_view():
+    for i, plan in enumerate(synth.trial_plan("mixed", 8, seed=22)):
+        shares = {}
+        for framing in ("interaction", "wide"):
+            params, _, kin, _ = synth.simulate_trial(i, *plan, 22, framing=framing)
+            shares[framing] = object_share(params, kin, SIZE)
+        assert shares["interaction"] > 3 * shares["wide"], plan  # ~x2.5 linear, ~x6 in area
+
+
+def numeric_leaves(tree, prefix="") -> dict:
+    """Every number of a nested params dict, by its dotted path (lists indexed)."""
+    items = tree.items() if isinstance(tree, dict) else enumerate(tree)
+    out = {}
+    for key, value in items:
+        path = f"{prefix}{key}"
+        if isinstance(value, dict | list):
+            out.update(numeric_leaves(value, path + "."))
+        elif isinstance(value, int | float) and not isinstance(value, bool):
+            out[path] = float(value)
+    return out
+
+
+def test_roll_out_hides_a_roll_from_everything_vision_and_action_show():
+    draws = []
+    for i in range(400):
+        rng = np.random.default_rng([31, i])
+        kind = ("ball_small", "ball_medium", "ball_large")[i % 3]
+        draws.append(
+            numeric_leaves(synth_physics.sample_params(rng, kind, "x", 1, 40, variant="roll_out"))
+        )
+    names = sorted(set.intersection(*(set(d) for d in draws)))
+    table = np.array([[d[n] for n in names] for d in draws])
+    a_roll = table[:, names.index("object.a_roll")]
+    lo, hi = synth_physics.ROLL_OUT_A_ROLL
+    assert a_roll.min() >= lo and a_roll.max() <= hi and a_roll.max() / a_roll.min() > 10
+    for j, name in enumerate(names):
+        if name == "object.a_roll" or table[:, j].std() == 0:
+            continue
+        r = np.corrcoef(a_roll, table[:, j])[0, 1]
+        assert abs(r) < 0.2, (name, r)  # 400 draws: |r| of independent values < 0.13 at 99 %
+
+
+def test_roll_out_balls_separate_after_the_push_and_roll_by_their_a_roll():
+    lo, hi = synth_physics.ROLL_OUT_A_ROLL
+    for i in range(6):
+        kind = ("ball_small", "ball_medium", "ball_large")[i % 3]
+        rolled = []
+        for a_roll in (lo, hi):
+            params, sim, kin, _ = synth.simulate_trial(
+                i, kind, "x", 1, 33, variant="roll_out", overrides={"object": {"a_roll": a_roll}}
+            )
+            c = sim["contact"]
+            lost = np.flatnonzero(c[:-1] & ~c[1:])
+            assert len(lost) == 1 and c[: lost[0] + 1].sum() >= 2  # pushed, then free for good
+            assert lost[0] + 1 >= params["motion"]["change"]["frame"]  # when the finger stops
+            rolled.append(kin["centre"][-1, 0] - kin["centre"][lost[0] + 1, 0])
+        assert rolled[0] > rolled[1] + 0.01  # the hidden deceleration sets the roll-out (m)
