@@ -197,7 +197,7 @@ def generate_trial(
         color, vis = vision.render_frame(camera, rays, static, prims, params, kin, k, light)
         images.append(vision.finish(color, camera, cam_params, v_rng))
         visible.append(vis)
-        boxes.append(vision.contact_box(camera, params, kin, k))
+        boxes.append(vision.contact_box(camera, params, kin, k, framing == "interaction"))
     centres = np.array([contact_centre(params, sim, k) for k in range(frames)])
     boxes = np.array(boxes)
     state = {

@@ -378,16 +378,29 @@ def cast_shadows(camera, rays, static, prims, ids, color, light) -> None:
     color[shadowed] *= static.shadow_ratio[shadowed][:, None]
 
 
-def contact_box(camera: Camera, params: dict, kin: dict, k: int) -> list[float]:
+def contact_box(
+    camera: Camera, params: dict, kin: dict, k: int, cover_object: bool = False
+) -> list[float]:
     """(y0, x0, y1, x1) frame fractions around the region where the gel meets the object.
 
     A 3-D box from 4 mm behind the gel face to 16 mm ahead of it, +-16 mm across, from the table to
-    3 mm above the gel, projected and clipped to the frame (at least one pixel wide).
+    3 mm above the gel, projected and clipped to the frame (at least one pixel wide). With
+    ``cover_object`` (the "interaction" framing) it also reaches over the object in contact: ahead
+    to 4 mm past the object's depth, across to 2 mm past a ball's radius, up to 2 mm above it.
     """
     n, u = kin["n"], kin["u"]
     face = kin["body"][k] + n * BODY_HALF[0]
+    ahead, across = 0.016, 0.016
     top = face[2] + GEL_H_MM / 2000.0 + 0.003
-    signs = [(a, b, c) for a in (-0.004, 0.016) for b in (-0.016, 0.016) for c in (0.0, top)]
+    if cover_object:
+        obj = params["object"]
+        radius = obj["radius_mm"] / 1000.0
+        if obj["kind"] == "ball":
+            ahead, across = max(ahead, 2 * radius + 0.004), max(across, radius + 0.002)
+            top = max(top, 2 * radius + 0.002)
+        else:
+            ahead = max(ahead, 2 * obj["head_radius_mm"] / 1000.0 + 0.004)
+    signs = [(a, b, c) for a in (-0.004, ahead) for b in (-across, across) for c in (0.0, top)]
     pts = np.array([[*(face[:2] + a * n[:2] + b * u[:2]), c] for a, b, c in signs])
     rows, cols, _ = camera.project(pts)
     size = camera.n
