@@ -250,7 +250,7 @@ def vary_approach(rng, obj: dict, motion: dict, contact: dict, framing: str) -> 
     that contact begins at a frame the actions do not tell (the gap is seen, not commanded)."""
     contact["gap_mm"] = uniform(rng, *APPROACH_GAP_MM)
     motion["cruise"] = uniform(rng, 0.025, 0.05)
-    motion["travel"] = contact["gap_mm"] / 1000.0 + uniform(rng, 0.02, 0.04)
+    motion["travel"] = uniform(rng, 0.04, 0.07)  # past any gap, and drawn apart from it
     motion["change"] = None
 
 
