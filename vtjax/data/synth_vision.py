@@ -298,21 +298,10 @@ def albedo_and_spec(prim: Prim, p: np.ndarray, params: dict, kin: dict, k: int):
     return ones * np.asarray(color), (ks, exponent)
 
 
-def render_frame(
-    camera: Camera,
-    rays: np.ndarray,
-    static: Static,
-    prims: list[Prim],
-    params: dict,
-    kin: dict,
-    k: int,
-    light: np.ndarray,
-) -> tuple[np.ndarray, float]:
-    """Linear colour [n, n, 3] float32 of frame k, and the object's visible fraction.
-
-    The visible fraction counts object pixels that are nearest among all surfaces, over those
-    where the object is in front of the static scene (i.e. would be seen without the finger).
-    """
+def id_buffer(camera: Camera, rays: np.ndarray, static: Static, prims: list[Prim]) -> tuple:
+    """Nearest surface per pixel at internal size n: (ray distance [n, n] float32, primitive index
+    [n, n] int16 (-1: the static table or wall), screen box of each primitive, and the count of
+    pixels where the object is in front of the static scene, finger or not)."""
     zbuf = static.t.copy()
     ids = np.full(zbuf.shape, -1, dtype=np.int16)
     boxes = []
@@ -329,6 +318,25 @@ def render_frame(
         win = t < sub
         sub[win] = t[win]
         ids[r0:r1, c0:c1][win] = index
+    return zbuf, ids, boxes, object_total
+
+
+def render_frame(
+    camera: Camera,
+    rays: np.ndarray,
+    static: Static,
+    prims: list[Prim],
+    params: dict,
+    kin: dict,
+    k: int,
+    light: np.ndarray,
+) -> tuple[np.ndarray, float]:
+    """Linear colour [n, n, 3] float32 of frame k, and the object's visible fraction.
+
+    The visible fraction counts object pixels that are nearest among all surfaces, over those
+    where the object is in front of the static scene (i.e. would be seen without the finger).
+    """
+    zbuf, ids, boxes, object_total = id_buffer(camera, rays, static, prims)
     color = static.color.copy()
     for index, (prim, (r0, r1, c0, c1)) in enumerate(zip(prims, boxes, strict=True)):
         if r1 <= r0 or c1 <= c0:
@@ -370,16 +378,29 @@ def cast_shadows(camera, rays, static, prims, ids, color, light) -> None:
     color[shadowed] *= static.shadow_ratio[shadowed][:, None]
 
 
-def contact_box(camera: Camera, params: dict, kin: dict, k: int) -> list[float]:
+def contact_box(
+    camera: Camera, params: dict, kin: dict, k: int, cover_object: bool = False
+) -> list[float]:
     """(y0, x0, y1, x1) frame fractions around the region where the gel meets the object.
 
     A 3-D box from 4 mm behind the gel face to 16 mm ahead of it, +-16 mm across, from the table to
-    3 mm above the gel, projected and clipped to the frame (at least one pixel wide).
+    3 mm above the gel, projected and clipped to the frame (at least one pixel wide). With
+    ``cover_object`` (the "interaction" framing) it also reaches over the object in contact: ahead
+    to 4 mm past the object's depth, across to 2 mm past a ball's radius, up to 2 mm above it.
     """
     n, u = kin["n"], kin["u"]
     face = kin["body"][k] + n * BODY_HALF[0]
+    ahead, across = 0.016, 0.016
     top = face[2] + GEL_H_MM / 2000.0 + 0.003
-    signs = [(a, b, c) for a in (-0.004, 0.016) for b in (-0.016, 0.016) for c in (0.0, top)]
+    if cover_object:
+        obj = params["object"]
+        radius = obj["radius_mm"] / 1000.0
+        if obj["kind"] == "ball":
+            ahead, across = max(ahead, 2 * radius + 0.004), max(across, radius + 0.002)
+            top = max(top, 2 * radius + 0.002)
+        else:
+            ahead = max(ahead, 2 * obj["head_radius_mm"] / 1000.0 + 0.004)
+    signs = [(a, b, c) for a in (-0.004, ahead) for b in (-across, across) for c in (0.0, top)]
     pts = np.array([[*(face[:2] + a * n[:2] + b * u[:2]), c] for a, b, c in signs])
     rows, cols, _ = camera.project(pts)
     size = camera.n
