@@ -187,3 +187,26 @@ def test_marked_fields_decide_what_resume_may_change_and_what_compiles_alike():
         assert state.compile_key(load(CONFIGS / "quickstart.json", override)) != state.compile_key(
             base
         ), override
+
+
+def test_a_saved_config_without_a_later_field_keeps_what_the_run_did(tmp_path, monkeypatch):
+    """Runs saved before `data.synthetic_framing` existed were generated with the wide framing:
+    reading their config.json must give "wide" (a new config file gets "interaction"), and
+    resuming such a run with the wide framing must not be refused as a changed config."""
+    from vtjax import run as run_lib
+
+    saved = config_lib.to_dict(config_lib.load("configs/quickstart"))
+    del saved["data"]["synthetic_framing"]
+    assert config_lib.from_dict(saved).data.synthetic_framing == "interaction"
+    assert config_lib.from_saved(saved).data.synthetic_framing == "wide"
+    kept = dict(saved, data={**saved["data"], "synthetic_framing": "interaction"})
+    assert config_lib.from_saved(kept).data.synthetic_framing == "interaction"
+
+    workdir = tmp_path / "old-run"
+    workdir.mkdir()
+    (workdir / "config.json").write_text(json.dumps(saved))
+    monkeypatch.setattr(run_lib, "_has_checkpoint", lambda _: True)
+    wide = config_lib.load("configs/quickstart", ["data.synthetic_framing=wide"])
+    run_lib.check_workdir(workdir, wide)
+    with pytest.raises(run_lib.RunDirError, match="synthetic_framing"):
+        run_lib.check_workdir(workdir, config_lib.load("configs/quickstart"))

@@ -376,6 +376,25 @@ def from_dict(values: dict[str, Any]) -> Config:
     return Config(**sections, name=name)
 
 
+# Fields added after runs were saved without them, whose default is not what those runs did:
+# a saved config that lacks one reads it as this value (the behaviour before the field existed).
+LEGACY_DEFAULTS = {("data", "synthetic_framing"): "wide"}
+
+
+def from_saved(values: dict[str, Any]) -> Config:
+    """`from_dict` for a config a run saved (config.json, checkpoint metadata, a converted
+    checkpoint): a field it lacks takes its `LEGACY_DEFAULTS` value where there is one, so an
+    older run keeps its data and numbers; other missing fields take their defaults."""
+    if not isinstance(values, dict):
+        return from_dict(values)
+    values = json.loads(json.dumps(values))
+    for (section, key), legacy in LEGACY_DEFAULTS.items():
+        part = values.setdefault(section, {})
+        if isinstance(part, dict):
+            part.setdefault(key, legacy)
+    return from_dict(values)
+
+
 def to_dict(config: Config) -> dict[str, Any]:
     """The config as nested JSON-able dicts (tuples become lists)."""
     return json.loads(json.dumps(dataclasses.asdict(config)))

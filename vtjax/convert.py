@@ -341,7 +341,7 @@ def from_torch(args: argparse.Namespace) -> None:
     if args.config:
         config = config_lib.load(args.config, args.set)
     elif "config" in extras:
-        config = config_lib.from_dict(config_lib.apply_overrides(extras["config"], args.set))
+        config = config_lib.from_saved(config_lib.apply_overrides(extras["config"], args.set))
     else:
         raise config_lib.ConfigError(f"{args.model} carries no vtjax config: pass --config")
     params = params_from_torch(state_dict, config)

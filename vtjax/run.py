@@ -175,7 +175,10 @@ def check_workdir(workdir: pathlib.Path, config: Config) -> None:
     resumable = config_lib.resumable()
     differences = [
         d
-        for d in config_differences(json.loads(config_file.read_text()), config_lib.to_dict(config))
+        for d in config_differences(
+            config_lib.to_dict(config_lib.from_saved(json.loads(config_file.read_text()))),
+            config_lib.to_dict(config),
+        )
         if d.split(":")[0] not in resumable
     ]
     if not differences:
@@ -546,7 +549,7 @@ def restore_best(
             f"{workdir} holds no trained run (no checkpoint or no config.json): train first "
             f"with python train.py --config configs/NAME --workdir {workdir}"
         )
-    like = state_lib.abstract_state(config_lib.from_dict(json.loads(config_file.read_text())))
+    like = state_lib.abstract_state(config_lib.from_saved(json.loads(config_file.read_text())))
     if mesh is not None:
         like = distributed.replicated_shapes(like, mesh)
     kinds = ("best", "latest") if kind is None else (kind,)
@@ -559,7 +562,7 @@ def restore_best(
                 errors.append(str(err))
                 continue
             if restored is not None:
-                config = config_lib.from_dict(restored.meta["config"])
+                config = config_lib.from_saved(restored.meta["config"])
                 return restored.state.params, config, restored.meta, restored.kind
     if errors:
         raise checkpoint.CheckpointError("\n".join(errors))
