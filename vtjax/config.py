@@ -23,6 +23,7 @@ FUSIONS = ("concat", "conv", "convlstm_cbam")
 SCHEDULES = ("none", "finn")
 SYNTH_OBJECTS = ("screw", "ball", "mixed")
 COMPUTE_DTYPES = ("float32", "bfloat16")
+LOSS_REGIONS = ("moving", "box")
 
 
 class ConfigError(ValueError):
@@ -77,6 +78,10 @@ class ModelConfig:
     `action_offset` = 1 feeds the action of the predicted frame t+1 at step t.
     `compute_dtype` is the dtype convolutions and matmuls compute in ("bfloat16" for mixed
     precision); parameters, optimiser state, loss and metrics stay float32.
+    `condition_next` also feeds the condition frame of the predicted step, `condition_skip`
+    adds the condition encoder's features to the mask decoder's skips, `cbam_min_hidden` is the
+    least hidden width of CBAM's channel MLP; their defaults are the paper's model
+    (docs/model.md, section 8).
     """
 
     target: str = "vision"
@@ -90,6 +95,9 @@ class ModelConfig:
     kernel_size: int = 5
     width: float = 1.0
     cbam_reduction: int = 16
+    cbam_min_hidden: int = 1
+    condition_next: bool = False
+    condition_skip: bool = False
     layer_norm_epsilon: float = 1e-5
     unroll: bool = False
     remat: bool = False
@@ -101,7 +109,9 @@ class TrainConfig:
     """Optimisation, teacher forcing (docs/model.md), logging and checkpoint cadence.
 
     `batch_size` is the global batch over all devices; `devices` = 0 trains on every device of
-    the run, N on the first N.
+    the run, N on the first N. `region_weight` > 0 weights the loss of the pixels of
+    `loss_region` ("moving": the target's moving region; "box": the occlusion box) by
+    1 + `region_weight` (docs/model.md, section 8); 0 is the paper's plain MSE.
     """
 
     steps: int = _marked(2000, BOOKKEEPING)
@@ -112,6 +122,8 @@ class TrainConfig:
     schedule: str = "none"
     schedule_k: float = 900.0
     loss_after_context: bool = False
+    region_weight: float = 0.0
+    loss_region: str = "moving"
     log_every: int = _marked(10, BOOKKEEPING)
     eval_every: int = _marked(500, BOOKKEEPING)
     eval_batches: int = _marked(8, BOOKKEEPING)
@@ -222,6 +234,12 @@ def validate(config: Config) -> None:
         f"data.action_form={d.action_form!r}: choose one of {ACTION_FORMS}",
     )
     _fail(m.cbam_reduction >= 1, "model.cbam_reduction must be >= 1")
+    _fail(m.cbam_min_hidden >= 1, "model.cbam_min_hidden must be >= 1")
+    for field in ("condition_next", "condition_skip"):
+        _fail(
+            not getattr(m, field) or m.condition != "none",
+            f"model.{field}=true needs a condition sense: set model.condition to the other sense",
+        )
     _fail(m.layer_norm_epsilon > 0, "model.layer_norm_epsilon must be > 0")
     _fail(
         m.compute_dtype in COMPUTE_DTYPES,
@@ -273,6 +291,16 @@ def validate(config: Config) -> None:
         not t.loss_after_context or t.context_frames < d.seq_len - 1,
         "train.loss_after_context=true leaves no predicted frame to score: lower "
         "train.context_frames",
+    )
+    _fail(t.region_weight >= 0, f"train.region_weight={t.region_weight}: must be >= 0")
+    _fail(
+        t.loss_region in LOSS_REGIONS,
+        f"train.loss_region={t.loss_region!r}: choose one of {LOSS_REGIONS}",
+    )
+    _fail(
+        t.loss_region != "box" or (d.occlude and m.target == "vision"),
+        "train.loss_region='box' weights the occlusion box of the predicted vision frames: set "
+        "data.occlude=true and model.target='vision', or use train.loss_region='moving'",
     )
     for field in ("log_every", "eval_every", "checkpoint_every", "eval_batches", "max_to_keep"):
         _fail(getattr(t, field) >= 1, f"train.{field} must be >= 1")

@@ -307,9 +307,21 @@ def shifted_windows(x: jax.Array, kernel: int) -> jax.Array:
     )
 
 
-def init_cbam(key: jax.Array, channels: int, reduction: int = 16, spatial_kernel: int = 7) -> dict:
-    """CBAM params: a shared channel MLP C -> C/r -> C (biased) and a k x k 2 -> 1 spatial conv."""
-    hidden = max(1, channels // reduction)
+def cbam_hidden(channels: int, reduction: int, min_hidden: int = 1) -> int:
+    """Hidden width of CBAM's channel MLP: C // r, at least `min_hidden`."""
+    return max(min_hidden, channels // reduction)
+
+
+def init_cbam(
+    key: jax.Array,
+    channels: int,
+    reduction: int = 16,
+    spatial_kernel: int = 7,
+    min_hidden: int = 1,
+) -> dict:
+    """CBAM params: a shared channel MLP C -> max(C // r, min_hidden) -> C (biased) and a
+    k x k 2 -> 1 spatial conv."""
+    hidden = cbam_hidden(channels, reduction, min_hidden)
     k1, k2, k3 = jax.random.split(key, 3)
     return {
         "channel_mlp1": init_dense(k1, channels, hidden),

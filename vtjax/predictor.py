@@ -132,8 +132,30 @@ def _run_stages(params, stages, x, states, epsilon, dtype, skips=None):
     return x, new_states, conv_outputs
 
 
-def _skip_channels(width: float) -> dict:
-    return {"enc0": scaled(32, width), "enc1": scaled(32, width)}
+def _skip_encoders(model) -> tuple:
+    """The encoders whose conv stages feed the mask decoder's skips: the target encoder's, and
+    with `model.condition_skip` also the condition encoder's (concatenated after it)."""
+    return (TARGET_ENCODER, CONDITION_ENCODER) if model.condition_skip else (TARGET_ENCODER,)
+
+
+def _skip_channels(model) -> dict:
+    """Channels of each skip of the mask decoder, read from the encoders' stage tables."""
+    names = [stage[1] for stage in MASK_DECODER if stage[0] == "skip"]
+    return {
+        name: sum(
+            scaled(base, model.width)
+            for encoder in _skip_encoders(model)
+            for _, stage_name, _, base, _ in encoder
+            if stage_name == name
+        )
+        for name in names
+    }
+
+
+def condition_channels(model) -> int:
+    """Input channels of the condition encoder: the condition frame of step t, and with
+    `model.condition_next` also that of the predicted step t + 1."""
+    return 3 * (1 + model.condition_next)
 
 
 def _fusion_stages(model) -> tuple:
@@ -166,7 +188,7 @@ def init_params(config: Config, key: jax.Array) -> dict:
     latent = scaled(LATENT_CHANNELS, width)
     if model.condition != "none":
         params["condition_encoder"] = _init_stages(
-            keys["condition"], CONDITION_ENCODER, size, 3, width
+            keys["condition"], CONDITION_ENCODER, size, condition_channels(model), width
         )
     concat_channels = latent * (1 + (model.condition != "none"))
     if model.fusion == "conv":
@@ -181,14 +203,17 @@ def init_params(config: Config, key: jax.Array) -> dict:
             k_lstm, _fusion_stages(model), size // 8, concat_channels, width
         )
         params["fusion"]["cbam"] = layers.init_cbam(
-            k_cbam, scaled(FUSION_CHANNELS, width), model.cbam_reduction
+            k_cbam,
+            scaled(FUSION_CHANNELS, width),
+            model.cbam_reduction,
+            min_hidden=model.cbam_min_hidden,
         )
     bottleneck_in = fused_channels(model) + (model.action_dim if model.use_action else 0)
     params["bottleneck"] = layers.init_conv(keys["bottleneck"], 1, bottleneck_in, latent)
     n_taps = model.num_kernels * model.kernel_size**2
     params["cdna_kernels"] = layers.init_dense(keys["kernels"], (size // 8) ** 2 * latent, n_taps)
     k_dec, k_logits = jax.random.split(keys["decoder"])
-    decoder = _init_stages(k_dec, MASK_DECODER, size // 8, latent, width, _skip_channels(width))
+    decoder = _init_stages(k_dec, MASK_DECODER, size // 8, latent, width, _skip_channels(model))
     decoder["logits"] = layers.init_conv(k_logits, 1, scaled(64, width), model.num_kernels + 1)
     params["mask_decoder"] = decoder
     return params
@@ -199,14 +224,16 @@ def zero_state(config: Config, batch: int) -> dict:
     model, size, width = config.model, config.data.image_size, config.model.width
     state = {"target_encoder": _zero_stage_states(TARGET_ENCODER, batch, size, 3, width)}
     if model.condition != "none":
-        state["condition_encoder"] = _zero_stage_states(CONDITION_ENCODER, batch, size, 3, width)
+        state["condition_encoder"] = _zero_stage_states(
+            CONDITION_ENCODER, batch, size, condition_channels(model), width
+        )
     if model.fusion == "convlstm_cbam":
         concat_channels = scaled(LATENT_CHANNELS, width) * (1 + (model.condition != "none"))
         state["fusion"] = _zero_stage_states(
             _fusion_stages(model), batch, size // 8, concat_channels, width
         )
     state["mask_decoder"] = _zero_stage_states(
-        MASK_DECODER, batch, size // 8, scaled(LATENT_CHANNELS, width), width, _skip_channels(width)
+        MASK_DECODER, batch, size // 8, scaled(LATENT_CHANNELS, width), width, _skip_channels(model)
     )
     return state
 
@@ -214,7 +241,9 @@ def zero_state(config: Config, batch: int) -> dict:
 def step(params: dict, config: Config, state: dict, frame, condition_frame, action):
     """One prediction step.
 
-    frame `[B, H, W, 3]` (x_t), condition_frame `[B, H, W, 3]` or None, action `[B, A]` or None.
+    frame `[B, H, W, 3]` (x_t), condition_frame `[B, H, W, 3]` or None (with
+    `model.condition_next` `[B, H, W, 6]`: the condition frames t and t + 1 on channels),
+    action `[B, A]` or None.
     Returns (prediction x_{t+1} `[B, H, W, 3]`, new state, aux) with aux = {"masks":
     `[B, H, W, N+1]`, "kernels": `[B, k, k, N]`, "latent": f_c `[B, H/8, W/8, 64w]`}, and with
     the ConvLSTM + CBAM fusion also CBAM's gates "channel_attention" `[B, 128w]` and
@@ -229,7 +258,7 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
     )
     fused = target_latent
     if model.condition != "none":
-        condition_latent, new_state["condition_encoder"], _ = _run_stages(
+        condition_latent, new_state["condition_encoder"], condition_skips = _run_stages(
             params["condition_encoder"],
             CONDITION_ENCODER,
             condition_frame,
@@ -238,6 +267,11 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
             dtype,
         )
         fused = jnp.concatenate([target_latent, condition_latent], axis=-1)
+        if model.condition_skip:
+            skips = {
+                name: jnp.concatenate([skips[name], condition_skips[name]], axis=-1)
+                for name in _skip_channels(model)
+            }
     if model.fusion == "conv":
         fused = jax.nn.relu(layers.conv(params["fusion"]["conv"], fused, dtype=dtype))
     elif model.fusion == "convlstm_cbam":

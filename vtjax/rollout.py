@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from vtjax import compiler, layers, predictor
+from vtjax import compiler, layers, metrics, predictor
 from vtjax.config import Config
 
 
@@ -37,6 +37,16 @@ def model_inputs(config: Config, batch: dict):
 
     condition = config.model.condition
     return sense(config.model.target), None if condition == "none" else sense(condition)
+
+
+def condition_steps(config: Config, condition: jax.Array) -> jax.Array:
+    """The condition input of each step, `[B, T, H, W, 3]` -> `[B, T-1, H, W, 3]` (frame t at
+    step t), or with `model.condition_next` `[B, T-1, H, W, 6]` (frames t and t + 1 on
+    channels: the condition is ground truth at every step, so the predicted step's is known)."""
+    steps = condition.shape[1] - 1
+    if config.model.condition_next:
+        return jnp.concatenate([condition[:, :steps], condition[:, 1:]], axis=-1)
+    return condition[:, :steps]
 
 
 def ground_truth_mask(
@@ -95,7 +105,7 @@ def rollout(
 
     xs = (
         time_major(frames[:, :steps]),
-        time_major(None if condition is None else condition[:, :steps]),
+        time_major(None if condition is None else condition_steps(config, condition)),
         time_major(actions),
         ground_truth_mask(steps, b, context_frames, ground_truth_count, key),
     )
@@ -127,6 +137,34 @@ def checkpointed(body, remat: bool):
     return jax.checkpoint(body, policy=policy)
 
 
+def loss_weights(config: Config, batch: dict) -> jax.Array | None:
+    """Per-pixel loss weights 1 + `train.region_weight` * region, broadcastable against the
+    predictions `[B, T-1, H, W, 3]`: the region is the target's moving region
+    (`metrics.moving_mask` of the window's ground-truth target frames, `[B, 1, H, W, 1]`, what
+    evaluation scores) or the occlusion box of each predicted frame (`[B, T-1, H, W, 1]`).
+    None with a zero weight (the paper's plain MSE)."""
+    train = config.train
+    if train.region_weight == 0:
+        return None
+    if train.loss_region == "moving":
+        region = metrics.moving_mask(batch[config.model.target])
+    else:
+        region = batch["occlusion_mask"][:, 1:]
+    return 1.0 + train.region_weight * region
+
+
+def frame_errors(predictions: jax.Array, targets: jax.Array, weights=None) -> jax.Array:
+    """Mean squared error of each frame `[B, T-1, H, W, C]` -> `[B, T-1]`; with `weights`
+    (`[B, T-1 or 1, H, W, 1]`), the weighted mean sum_i w_i e_i^2 / sum_i w_i over the
+    frame's pixels and channels i."""
+    squared = jnp.square(predictions - targets)
+    if weights is None:
+        return jnp.mean(squared, axis=(2, 3, 4))
+    weights = jnp.broadcast_to(weights, squared.shape[:-1] + (1,))
+    total = jnp.sum(weights, axis=(2, 3, 4)) * squared.shape[-1]
+    return jnp.sum(weights * squared, axis=(2, 3, 4)) / total
+
+
 def loss(
     params: dict,
     config: Config,
@@ -138,7 +176,8 @@ def loss(
 ) -> jax.Array:
     """Mean squared error over the predicted frames (paper Eq. 2), averaged over batch, pixels,
     channels and steps. With `train.loss_after_context`, only frames t >= context_frames count
-    (Finn's loss)."""
+    (Finn's loss); with `train.region_weight`, each frame's error is the weighted mean of
+    `frame_errors` (`loss_weights`)."""
     predictions = rollout(
         params,
         config,
@@ -148,7 +187,7 @@ def loss(
         key=key,
     )
     targets = batch[config.model.target][:, 1:]
-    per_step = jnp.mean(jnp.square(predictions - targets), axis=(0, 2, 3, 4))
+    per_step = jnp.mean(frame_errors(predictions, targets, loss_weights(config, batch)), axis=0)
     if config.train.loss_after_context:
         per_step = per_step[context_frames - 1 :]
     return jnp.mean(per_step)

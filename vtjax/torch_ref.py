@@ -26,6 +26,7 @@ from torch import nn
 from vtjax.config import Config
 
 RELU_SHIFT = 1e-12
+MOVING_THRESHOLD = 8.0 / 255.0  # vtjax.metrics.MOVING_THRESHOLD
 
 
 def tf_same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
@@ -106,9 +107,9 @@ class ConvLSTMCell(nn.Module):
 class ChannelGate(nn.Module):
     """CBAM channel attention: x * sigmoid(MLP(avgpool x) + MLP(maxpool x)), one shared MLP."""
 
-    def __init__(self, channels: int, reduction: int):
+    def __init__(self, channels: int, reduction: int, min_hidden: int = 1):
         super().__init__()
-        hidden = max(1, channels // reduction)
+        hidden = max(min_hidden, channels // reduction)
         self.mlp = nn.Sequential(
             nn.Linear(channels, hidden), nn.ReLU(), nn.Linear(hidden, channels)
         )
@@ -133,9 +134,9 @@ class SpatialGate(nn.Module):
 class CBAM(nn.Module):
     """Woo et al. 2018: channel gate, then spatial gate, on `[B, C, H, W]`."""
 
-    def __init__(self, channels: int, reduction: int):
+    def __init__(self, channels: int, reduction: int, min_hidden: int = 1):
         super().__init__()
-        self.channel_gate = ChannelGate(channels, reduction)
+        self.channel_gate = ChannelGate(channels, reduction, min_hidden)
         self.spatial_gate = SpatialGate()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -171,11 +172,15 @@ class TargetEncoder(nn.Module):
 
 
 class ConditionEncoder(nn.Module):
-    """The other sense's lighter encoder (two ConvLSTMs): `[B, 3, H, W] -> [B, 64w, H/8, W/8]`."""
+    """The other sense's lighter encoder (two ConvLSTMs): `[B, I, H, W] -> [B, 64w, H/8, W/8]`
+    (I = 3, or 6 with the next condition frame).
 
-    def __init__(self, ch, eps: float):
+    Also returns its H/2 and H/4 conv features (the decoder's skips with `condition_skip`).
+    """
+
+    def __init__(self, ch, eps: float, in_channels: int = 3):
         super().__init__()
-        self.conv0 = Conv2dSame(3, ch(32), 5, stride=2, bias=False)
+        self.conv0 = Conv2dSame(in_channels, ch(32), 5, stride=2, bias=False)
         self.norm0 = LayerNorm2d(ch(32), eps)
         self.lstm1 = ConvLSTMCell(ch(32), ch(32), eps)
         self.conv1 = Conv2dSame(ch(32), ch(32), 3, stride=2)
@@ -184,9 +189,11 @@ class ConditionEncoder(nn.Module):
 
     def forward(self, x: torch.Tensor, state=None):
         s1, s2 = state or (None, None)
-        x, s1 = self.lstm1(F.relu(self.norm0(self.conv0(x))), s1)
-        x, s2 = self.lstm2(F.relu(self.conv1(x)), s2)
-        return F.relu(self.conv2(x)), (s1, s2)
+        skip0 = F.relu(self.norm0(self.conv0(x)))
+        x, s1 = self.lstm1(skip0, s1)
+        skip1 = F.relu(self.conv1(x))
+        x, s2 = self.lstm2(skip1, s2)
+        return F.relu(self.conv2(x)), (skip0, skip1), (s1, s2)
 
 
 class ConcatFusion(nn.Module):
@@ -210,11 +217,19 @@ class ConvFusion(nn.Module):
 class ConvLSTMCBAMFusion(nn.Module):
     """The proposed fusion: ConvLSTM(s) of 128w channels, then CBAM."""
 
-    def __init__(self, in_channels: int, channels: int, layers: int, reduction: int, eps: float):
+    def __init__(
+        self,
+        in_channels: int,
+        channels: int,
+        layers: int,
+        reduction: int,
+        eps: float,
+        min_hidden: int = 1,
+    ):
         super().__init__()
         sizes = [in_channels] + [channels] * layers
         self.lstms = nn.ModuleList(ConvLSTMCell(cin, channels, eps) for cin in sizes[:-1])
-        self.cbam = CBAM(channels, reduction)
+        self.cbam = CBAM(channels, reduction, min_hidden)
 
     def forward(self, z: torch.Tensor, state=None):
         state = state or (None,) * len(self.lstms)
@@ -226,15 +241,17 @@ class ConvLSTMCBAMFusion(nn.Module):
 
 
 class MaskDecoder(nn.Module):
-    """f_c `[B, 64w, H/8, W/8]` -> N + 1 softmax masks `[B, N + 1, H, W]`, with encoder skips."""
+    """f_c `[B, 64w, H/8, W/8]` -> N + 1 softmax masks `[B, N + 1, H, W]`, with encoder skips
+    (`skip_encoders` of them concatenated at each, 32w channels each)."""
 
-    def __init__(self, ch, num_masks: int, eps: float):
+    def __init__(self, ch, num_masks: int, eps: float, skip_encoders: int = 1):
         super().__init__()
+        skip = skip_encoders * ch(32)
         self.deconv1 = ConvTranspose2dSame(ch(64), ch(64), 3, stride=2)
         self.lstm1 = ConvLSTMCell(ch(64), ch(64), eps)
-        self.deconv2 = ConvTranspose2dSame(ch(64) + ch(32), ch(96), 3, stride=2)
+        self.deconv2 = ConvTranspose2dSame(ch(64) + skip, ch(96), 3, stride=2)
         self.lstm2 = ConvLSTMCell(ch(96), ch(32), eps)
-        self.deconv3 = ConvTranspose2dSame(ch(32) + ch(32), ch(64), 3, stride=2, bias=False)
+        self.deconv3 = ConvTranspose2dSame(ch(32) + skip, ch(64), 3, stride=2, bias=False)
         self.norm3 = LayerNorm2d(ch(64), eps)
         self.masks = nn.Conv2d(ch(64), num_masks, 1)
 
@@ -285,6 +302,8 @@ class Predictor(nn.Module):
         super().__init__()
         m = config.model
         self.condition = m.condition
+        self.condition_next = m.condition_next
+        self.condition_skip = m.condition_skip
         self.use_action = m.use_action
         self.action_offset = m.action_offset
         self.kernel_size = m.kernel_size
@@ -297,7 +316,7 @@ class Predictor(nn.Module):
         self.target_encoder = TargetEncoder(ch, eps)
         latent = ch(64)
         if m.condition != "none":
-            self.condition_encoder = ConditionEncoder(ch, eps)
+            self.condition_encoder = ConditionEncoder(ch, eps, 3 * (1 + m.condition_next))
             latent += ch(64)
         if m.fusion == "concat":
             self.fusion, fused = ConcatFusion(), latent
@@ -305,13 +324,13 @@ class Predictor(nn.Module):
             self.fusion, fused = ConvFusion(latent, ch(128)), ch(128)
         else:
             self.fusion = ConvLSTMCBAMFusion(
-                latent, ch(128), m.fusion_lstm_layers, m.cbam_reduction, eps
+                latent, ch(128), m.fusion_lstm_layers, m.cbam_reduction, eps, m.cbam_min_hidden
             )
             fused = ch(128)
         self.bottleneck = nn.Conv2d(fused + (m.action_dim if m.use_action else 0), ch(64), 1)
         side = config.data.image_size // 8
         self.cdna_fc = nn.Linear(ch(64) * side * side, m.num_kernels * m.kernel_size**2)
-        self.mask_decoder = MaskDecoder(ch, m.num_kernels + 1, eps)
+        self.mask_decoder = MaskDecoder(ch, m.num_kernels + 1, eps, 1 + m.condition_skip)
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -323,7 +342,8 @@ class Predictor(nn.Module):
                     nn.init.zeros_(module.bias)
 
     def step(self, frame, condition_frame, action, state=None):
-        """x_t `[B, 3, H, W]` (+ condition `[B, 3, H, W]`, action `[B, A]`) -> x_{t+1}.
+        """x_t `[B, 3, H, W]` (+ condition `[B, 3, H, W]`, or `[B, 6, H, W]` with frames t and
+        t + 1 when `condition_next`; action `[B, A]`) -> x_{t+1}.
 
         Returns (prediction `[B, 3, H, W]`, new state, aux) with aux = {"masks" `[B, N+1, H, W]`,
         "kernels" `[B, N, k, k]`, "latent" f_c `[B, 64w, H/8, W/8]`}; state None starts a sequence.
@@ -331,10 +351,14 @@ class Predictor(nn.Module):
         state, new_state = state or {}, {}
         z, skips, new_state["target"] = self.target_encoder(frame, state.get("target"))
         if self.condition != "none":
-            c, new_state["condition"] = self.condition_encoder(
+            c, condition_skips, new_state["condition"] = self.condition_encoder(
                 condition_frame, state.get("condition")
             )
             z = torch.cat([z, c], dim=1)
+            if self.condition_skip:
+                skips = tuple(
+                    torch.cat(pair, dim=1) for pair in zip(skips, condition_skips, strict=True)
+                )
         z, new_state["fusion"] = self.fusion(z, state.get("fusion"))
         if self.use_action:
             tiled = action[:, :, None, None].expand(-1, -1, *z.shape[-2:])
@@ -361,7 +385,8 @@ class Predictor(nn.Module):
         """Predicts frames 1..T-1 of a window: frames `[B, T, 3, H, W]` -> `[B, T-1, 3, H, W]`.
 
         condition `[B, T, 3, H, W]` and actions `[B, T, A]` when the config uses them; the action
-        fed at step t is that of frame t + `action_offset`. `ground_truth_mask` `[T-1, B]` (bool)
+        fed at step t is that of frame t + `action_offset`, the condition that of frame t (and
+        of frame t + 1 with `condition_next`). `ground_truth_mask` `[T-1, B]` (bool)
         says which samples get the ground-truth frame at each step, the others their previous
         prediction; by default all samples for t < `context_frames` and none afterwards. Pass a
         random subset after the context for Finn's scheduled sampling.
@@ -373,9 +398,14 @@ class Predictor(nn.Module):
         for i in range(t - 1):
             use_truth = ground_truth_mask[i].view(b, 1, 1, 1)
             frame = torch.where(use_truth, frames[:, i], prediction)
+            condition_frame = None
+            if condition is not None:
+                condition_frame = condition[:, i]
+                if self.condition_next:
+                    condition_frame = torch.cat([condition_frame, condition[:, i + 1]], dim=1)
             prediction, state, _ = self.step(
                 frame,
-                None if condition is None else condition[:, i],
+                condition_frame,
                 actions[:, i + self.action_offset] if self.use_action else None,
                 state,
             )
@@ -389,12 +419,13 @@ def context_mask(steps: int, batch: int, context_frames: int, device=None) -> to
     return (t < context_frames).expand(steps, batch)
 
 
-BATCH_KEYS = ("vision", "tactile", "vision_input", "action")
+BATCH_KEYS = ("vision", "tactile", "vision_input", "occlusion_mask", "action")
 
 
 def to_torch_batch(batch: dict) -> dict[str, torch.Tensor]:
-    """The arrays of a vtjax batch that the model reads, as float32 tensors: NHWC frames
-    `[B, T, H, W, 3]` become NCHW `[B, T, 3, H, W]`; actions `[B, T, A]` stay as they are."""
+    """The arrays of a vtjax batch that the model and its loss read, as float32 tensors: NHWC
+    frames `[B, T, H, W, 3]` (and masks `[B, T, H, W, 1]`) become NCHW `[B, T, 3, H, W]`;
+    actions `[B, T, A]` stay as they are."""
     out = {}
     for key in BATCH_KEYS:
         if key in batch:
@@ -439,11 +470,25 @@ def loss(
     ground_truth_mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Mean squared error over the predicted frames (paper Eq. 2); with
-    `train.loss_after_context`, only frames t >= context_frames count."""
+    `train.loss_after_context`, only frames t >= context_frames count; with
+    `train.region_weight`, each frame's error is weighted by 1 + weight * region (the moving
+    region or the occlusion box), normalised by the sum of the weights."""
     predictions = rollout(
         model, batch, config, context_frames=context_frames, ground_truth_mask=ground_truth_mask
     )
-    per_step = (predictions - batch[config.model.target][:, 1:]).square().mean(dim=(0, 2, 3, 4))
-    if config.train.loss_after_context:
+    targets = batch[config.model.target]
+    squared = (predictions - targets[:, 1:]).square()
+    weights = torch.ones_like(squared[:, :, :1])
+    t = config.train
+    if t.region_weight > 0:
+        if t.loss_region == "moving":
+            change = (targets - targets[:, :1]).abs().amax(dim=(1, 2), keepdim=True)
+            region = (change > MOVING_THRESHOLD).float()  # [B, 1, 1, H, W]
+        else:
+            region = batch["occlusion_mask"][:, 1:]  # [B, T-1, 1, H, W]
+        weights = weights + t.region_weight * region
+    weights = weights.expand_as(squared)
+    per_step = ((weights * squared).sum(dim=(2, 3, 4)) / weights.sum(dim=(2, 3, 4))).mean(dim=0)
+    if t.loss_after_context:
         per_step = per_step[context_frames - 1 :]
     return per_step.mean()
