@@ -302,3 +302,149 @@ def test_bfloat16_training_lowers_the_loss(short_setup):
     assert {leaf.dtype for leaf in jax.tree.leaves(params)} == {jnp.dtype(jnp.float32)}
     assert all(b < a for a, b in itertools.pairwise(losses)), losses  # every step lowers it
     assert losses[-1] < 0.97 * losses[0], losses
+
+
+# --------------------------------------------------------------------------------------------
+# Options for using the condition sense (docs/model.md, section 8)
+
+
+def moving_square_batch(steps=4, seed=7):
+    """Vision frames of a grey background with a bright 4 x 4 square moving 3 px per frame,
+    so only part of each window moves; random tactile frames and actions."""
+    batch = make_batch(seed, steps=steps)
+    vision = np.full((B, steps, SIZE, SIZE, 3), 0.5, np.float32)
+    for b, t in itertools.product(range(B), range(steps)):
+        y, x = 4 + 5 * b, 2 + 3 * t
+        vision[b, t, y : y + 4, x : x + 4] = 1.0
+    return dict(batch, vision=jnp.asarray(vision))
+
+
+@pytest.mark.parametrize("region", ["moving", "box"])
+def test_region_weighted_loss_equals_the_weighted_mse_by_hand(region):
+    """The loss with `train.region_weight` is, per predicted frame, sum(w e^2) / sum(w) over
+    pixels and channels with w = 1 + weight on the region; then the mean over windows and the
+    scored steps. The box case also scores only frames after the context."""
+    steps, weight, context = 4, 3.0, 2
+    batch = moving_square_batch(steps)
+    box = np.zeros((B, steps, SIZE, SIZE, 1), np.float32)
+    for t in range(steps):
+        box[:, t, 10 + t : 20, 8 : 24 - t] = 1.0  # a box that changes per frame
+    batch["occlusion_mask"] = jnp.asarray(box)
+    config = C.replace(
+        tiny(),
+        data={"seq_len": steps, "occlude": region == "box"},
+        train={
+            "region_weight": weight,
+            "loss_region": region,
+            "loss_after_context": region == "box",
+        },
+    )
+    params = model.init_params(config, jax.random.key(1))
+    predictions = np.asarray(model.jit_rollout(params, config, batch, context_frames=context))
+    value = model.loss(params, config, batch, context_frames=context)
+
+    target = np.asarray(batch["vision"])
+    if region == "moving":  # the evaluation's definition, written out in numpy
+        moving = np.any(np.abs(target - target[:, :1]) > 8 / 255, axis=(1, 4))  # [B, H, W]
+        assert 0 < moving.mean() < 0.2  # a part of the frame: the weights are not uniform
+        area = np.repeat(moving[:, None], steps - 1, axis=1)
+    else:
+        area = box[:, 1:, ..., 0] > 0
+    first = context - 1 if region == "box" else 0
+    frame_losses = []
+    for b, t in itertools.product(range(B), range(first, steps - 1)):
+        w = np.where(area[b, t], 1.0 + weight, 1.0)[..., None] * np.ones(3)
+        e2 = (predictions[b, t] - target[b, t + 1]) ** 2
+        frame_losses.append((w * e2).sum() / w.sum())
+    np.testing.assert_allclose(value, np.mean(frame_losses), rtol=1e-5)
+    plain = C.replace(config, train={"region_weight": 0.0})
+    unweighted = np.mean((predictions[:, first:] - target[:, 1 + first :]) ** 2)
+    np.testing.assert_allclose(
+        model.loss(params, plain, batch, context_frames=context), unweighted, rtol=1e-5
+    )
+    assert abs(float(value) - unweighted) > 1e-3 * unweighted  # the weight changed the loss
+
+
+@pytest.mark.parametrize("condition_next", [False, True])
+def test_condition_next_feeds_the_predicted_steps_condition_frame(condition_next):
+    """With `model.condition_next` the prediction of step t (frame t + 1) depends on the
+    condition frames 0..t+1, without it on 0..t: perturbing condition frame k changes the
+    predictions of steps >= k - 1, or >= k, and no earlier one (frame T-1 included)."""
+    steps = 4
+    config = tiny(condition_next=condition_next)
+    params = model.init_params(config, jax.random.key(2))
+    batch = make_batch(3, steps=steps)
+    noise = jnp.asarray(np.random.default_rng(4).random((SIZE, SIZE, 3)), jnp.float32)
+    with jax.disable_jit():  # op by op: no compilation for a forward check
+        base = model.rollout(params, config, batch, context_frames=1)
+        for frame in range(steps):
+            perturbed = dict(batch, tactile=batch["tactile"].at[:, frame].add(noise))
+            out = model.rollout(params, config, perturbed, context_frames=1)
+            changed = np.abs(np.asarray(out - base)).max(axis=(0, 2, 3, 4)) > 1e-6
+            first = frame - 1 if condition_next else frame
+            want = np.arange(steps - 1) >= first
+            np.testing.assert_array_equal(changed, want, err_msg=f"condition frame {frame}")
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def one_step_loss_grad(config, params, batch):
+    """d (one predictor step's MSE) / d params."""
+    state = predictor.zero_state(config, B)
+    condition = rollout.condition_steps(config, batch["tactile"])[:, 0]
+
+    def one_step(p):
+        prediction, _, _ = predictor.step(
+            p, config, state, batch["vision"][:, 0], condition, batch["action"][:, 1]
+        )
+        return jnp.mean(jnp.square(prediction - batch["vision"][:, 1]))
+
+    return jax.grad(one_step)(params)
+
+
+def test_condition_skip_reaches_the_mask_decoder_when_the_fusion_path_is_cut():
+    """With the condition encoder's last conv zeroed, its latent is 0 and the fusion sees
+    nothing of the condition: the gradient reaching the condition encoder's first conv is then
+    zero without `model.condition_skip` and nonzero with it (through the skips alone)."""
+    batch = make_batch(5, steps=2)
+    norms = {}
+    for skip in (False, True):
+        config = tiny(condition_skip=skip, width=0.25, fusion="concat")
+        params = model.init_params(config, jax.random.key(6))
+        enc2 = params["condition_encoder"]["enc2"]
+        cut = {**params["condition_encoder"], "enc2": jax.tree.map(jnp.zeros_like, enc2)}
+        for name, p in (("whole", params), ("cut", {**params, "condition_encoder": cut})):
+            grads = one_step_loss_grad(config, p, batch)
+            norms[skip, name] = float(jnp.abs(grads["condition_encoder"]["enc0"]["kernel"]).max())
+    assert norms[False, "whole"] > 0 and norms[True, "whole"] > 0  # the fusion path's gradient
+    assert norms[False, "cut"] == 0  # the cut removes it
+    assert norms[True, "cut"] > 0  # the skip carries one of its own
+
+
+def shapes_of(config):
+    init = functools.partial(model.init_params, config)
+    return model.param_shapes(jax.eval_shape(init, jax.random.key(0)))
+
+
+def test_condition_fields_set_the_input_and_skip_channels():
+    """Width 0.25: the condition encoder reads 3 or 6 channels; the decoder's up2 / up3 read
+    the decoder's 16 / 8 channels plus the 8-channel target skip, plus 8 condition channels."""
+    for condition_next, condition_skip in itertools.product((False, True), repeat=2):
+        config = tiny(width=0.25, condition_next=condition_next, condition_skip=condition_skip)
+        shapes = shapes_of(config)
+        assert shapes["condition_encoder/enc0/kernel"] == (5, 5, 6 if condition_next else 3, 8)
+        extra = 8 if condition_skip else 0
+        assert shapes["mask_decoder/up2/kernel"] == (3, 3, 16 + 8 + extra, 24)
+        assert shapes["mask_decoder/up3/kernel"] == (3, 3, 8 + 8 + extra, 16)
+
+
+@pytest.mark.parametrize(
+    "width,min_hidden,hidden",
+    [(0.25, 1, 2), (0.25, 4, 4), (1.0, 1, 8), (1.0, 4, 8), (1.0, 12, 12)],
+)
+def test_cbam_min_hidden_sets_the_channel_mlp_width(width, min_hidden, hidden):
+    """max(128w // 16, cbam_min_hidden): 32 // 16 = 2 at width 0.25, 128 // 16 = 8 at 1.0."""
+    config = tiny(width=width, cbam_min_hidden=min_hidden)
+    shapes = shapes_of(config)
+    channels = round(128 * width)
+    assert shapes["fusion/cbam/channel_mlp1/kernel"] == (channels, hidden)
+    assert shapes["fusion/cbam/channel_mlp2/kernel"] == (hidden, channels)
