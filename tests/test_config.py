@@ -132,6 +132,24 @@ def test_wrong_types_say_what_was_expected(override, expected):
         (["data.image_size=8"], "at least 16 .SSIM's 11x11 window"),
         (["model.fusion=attention"], "choose one of"),
         (["data.action_form=velocity"], r"data.action_form='velocity': choose one of"),
+        (
+            ["train.loss_region=edges"],
+            r"train.loss_region='edges': choose one of \('moving', 'box'\)",
+        ),
+        (["train.region_weight=-1"], r"train.region_weight=-1.0: must be >= 0"),
+        (["train.loss_region=box"], r"train.loss_region='box' .* set data.occlude=true"),
+        (
+            [
+                "train.loss_region=box",
+                "data.occlude=true",
+                "model.target=tactile",
+                "model.condition=vision",
+            ],
+            r"model.target='vision'",
+        ),
+        (["model.cbam_min_hidden=0"], "model.cbam_min_hidden must be >= 1"),
+        (["model.condition=none", "model.condition_next=true"], "model.condition_next=true needs"),
+        (["model.condition=none", "model.condition_skip=true"], "model.condition_skip=true needs"),
     ],
 )
 def test_invalid_combinations_are_explained(overrides, expected):
@@ -175,13 +193,23 @@ def test_marked_fields_decide_what_resume_may_change_and_what_compiles_alike():
     resumable = config_lib.resumable()
     assert {"train.steps", "train.log_every", "train.devices", "name"} <= resumable
     assert not {"train.learning_rate", "train.seed", "model.width"} & resumable
+    new_fields = {"train.region_weight", "train.loss_region", "model.condition_next"}
+    assert not {*new_fields, "model.condition_skip", "model.cbam_min_hidden"} & resumable
     base = load(CONFIGS / "quickstart.json")
     # bookkeeping and host-only fields share the compiled code; the others do not
     for override in ("train.steps=7", "train.seed=3", "eval.num_samples=1", "data.prefetch=0"):
         assert state.compile_key(load(CONFIGS / "quickstart.json", override)) == state.compile_key(
             base
         ), override
-    for override in ("train.learning_rate=0.01", "model.width=0.5", "train.devices=2"):
+    for override in (
+        "train.learning_rate=0.01",
+        "model.width=0.5",
+        "train.devices=2",
+        "train.region_weight=1.0",
+        "model.condition_next=true",
+        "model.condition_skip=true",
+        "model.cbam_min_hidden=4",
+    ):
         assert state.compile_key(load(CONFIGS / "quickstart.json", override)) != state.compile_key(
             base
         ), override

@@ -350,6 +350,15 @@ CASES = [
     Case("vision", "none", False, "conv", 1, 1, occluded=True),
     Case("tactile", "vision", True, "conv", 4, 1),
     Case("tactile", "none", True, "convlstm_cbam", 1),
+    # the options for using the condition sense (docs/model.md, section 8)
+    Case(
+        "vision",
+        "tactile",
+        True,
+        "convlstm_cbam",
+        fields=(("condition_next", True), ("condition_skip", True), ("cbam_min_hidden", 4)),
+    ),
+    Case("tactile", "vision", False, "conv", 1, occluded=True, fields=(("condition_next", True),)),
 ]
 # The rest of the full product, collected only when asked for (VTJAX_FULL_PARITY=1).
 REST = [
@@ -440,6 +449,29 @@ def test_rollout_outputs_and_gradients(case):
     )
     for path, grad in jax.tree.leaves_with_path(grads):
         assert_close_relative(grad, leaf(torch_grads, path), 1e-4, jax.tree_util.keystr(path))
+
+
+@pytest.mark.parametrize("region", ["moving", "box"])
+def test_region_weighted_losses_agree(region):
+    """`train.region_weight`'s loss in both frameworks, on a window where a square moves over a
+    still background (the moving region is part of the frame) and with a per-frame box."""
+    config = config_lib.replace(
+        tiny(fusion="concat"),
+        data={"occlude": region == "box"},
+        train={"region_weight": 2.0, "loss_region": region, "loss_after_context": True},
+    )
+    net, params = random_weights(config, 2)
+    batch = make_batch(4)
+    vision = np.full_like(batch["vision"], 0.25)
+    box = np.zeros(vision.shape[:-1] + (1,), np.float32)
+    for t in range(T):
+        vision[:, t, 6:12, t : t + 6] = 0.9
+        box[:, t, 4 + t // 2 : 26, 3:20] = 1.0
+    batch = occlude({**batch, "vision": vision, "occlusion_mask": box})
+    with jax.disable_jit():
+        value = model.loss(params, config, batch, context_frames=4)
+    torch_value = torch_ref.loss(net, torch_ref.to_torch_batch(batch), config, context_frames=4)
+    np.testing.assert_allclose(value, torch_value.item(), rtol=1e-5)
 
 
 # --------------------------------------------------------------------------------------------
