@@ -20,6 +20,10 @@ Sizes for an H x W input (the paper: 256 x 256); every channel count is multipli
   ConvLSTM 32 | concat enc0 | convT3x3/2 -> 64, LN, ReLU | conv1x1 -> N + 1 | softmax.
 - composite: x_{t+1} = mask_0 x_t + sum_n mask_n J_n (no "from scratch" image; all N kernels used).
 
+Off by default (docs/model.md, section 8): `model.condition_next` also feeds the condition frame
+t + 1 (6 input channels), `model.condition_skip` adds the condition encoder's enc0 and enc1 to
+the decoder's skips, `model.cbam_min_hidden` floors CBAM's hidden width.
+
 Decisions where the paper is silent (also in the README): LayerNorm eps 1e-5 (1e-12 for TF
 parity via `model.layer_norm_epsilon`); one fusion ConvLSTM by default (Figure 2's caption says
 two: `model.fusion_lstm_layers`); CBAM without BatchNorm, spatial descriptors ordered
