@@ -340,8 +340,11 @@ def test_region_weighted_loss_equals_the_weighted_mse_by_hand(region):
         },
     )
     params = model.init_params(config, jax.random.key(1))
-    predictions = np.asarray(model.jit_rollout(params, config, batch, context_frames=context))
-    value = model.loss(params, config, batch, context_frames=context)
+    plain = C.replace(config, train={"region_weight": 0.0})
+    with jax.disable_jit():  # op by op: three compilations of the rollout would cost more
+        predictions = np.asarray(model.rollout(params, config, batch, context_frames=context))
+        value = model.loss(params, config, batch, context_frames=context)
+        plain_value = model.loss(params, plain, batch, context_frames=context)
 
     target = np.asarray(batch["vision"])
     if region == "moving":  # the evaluation's definition, written out in numpy
@@ -357,11 +360,8 @@ def test_region_weighted_loss_equals_the_weighted_mse_by_hand(region):
         e2 = (predictions[b, t] - target[b, t + 1]) ** 2
         frame_losses.append((w * e2).sum() / w.sum())
     np.testing.assert_allclose(value, np.mean(frame_losses), rtol=1e-5)
-    plain = C.replace(config, train={"region_weight": 0.0})
     unweighted = np.mean((predictions[:, first:] - target[:, 1 + first :]) ** 2)
-    np.testing.assert_allclose(
-        model.loss(params, plain, batch, context_frames=context), unweighted, rtol=1e-5
-    )
+    np.testing.assert_allclose(plain_value, unweighted, rtol=1e-5)
     assert abs(float(value) - unweighted) > 1e-3 * unweighted  # the weight changed the loss
 
 
