@@ -365,6 +365,17 @@ def test_region_weighted_loss_equals_the_weighted_mse_by_hand(region):
     assert abs(float(value) - unweighted) > 1e-3 * unweighted  # the weight changed the loss
 
 
+def test_the_train_batch_keeps_the_box_only_for_a_box_weighted_loss():
+    from vtjax import train_step
+
+    batch = {**make_batch(), "occlusion_mask": np.zeros((B, T, SIZE, SIZE, 1), np.float32)}
+    base = C.replace(tiny(), data={"occlude": True})
+    box = C.replace(base, train={"region_weight": 1.0, "loss_region": "box"})
+    assert "occlusion_mask" in train_step.train_batch(box, batch)
+    for config in (base, C.replace(base, train={"region_weight": 1.0})):
+        assert "occlusion_mask" not in train_step.train_batch(config, batch)
+
+
 @pytest.mark.parametrize("condition_next", [False, True])
 def test_condition_next_feeds_the_predicted_steps_condition_frame(condition_next):
     """With `model.condition_next` the prediction of step t (frame t + 1) depends on the
