@@ -63,7 +63,7 @@ def test_full_state_oracle_is_the_noise_free_truth(recorded):
     clean = generate(merged(PINS, NOISE_OFF))
     truth = truth_world(recorded)
     for sense in ("vision", "tactile"):
-        oracle = ceilings.TrialOracle(sense, truth, TIMING, (), [], keep=1)
+        oracle = ceilings.TrialOracle(sense, truth, TIMING, "full", [], keep=1)
         prediction, ess = oracle.predict(0, FRAMES, 1)
         expected = clean[sense][1:].astype(np.float32) / 255
         error = np.abs(prediction - expected).mean(axis=(1, 2, 3))
@@ -96,8 +96,7 @@ def test_no_touch_oracle_is_the_weighted_mixture_of_the_draws(recorded):
     draws = [
         ceilings.World(synth.merge(recorded["params"], {"object": d}), truth.stream) for d in DRAWS
     ]
-    hidden = ceilings.hidden_paths("vision", "no_condition")
-    oracle = ceilings.TrialOracle("vision", truth, TIMING, hidden, draws, keep=2)
+    oracle = ceilings.TrialOracle("vision", truth, TIMING, "no_condition", draws, keep=2)
     renders = [generate(merged(with_object(d), NOISE_OFF)) for d in DRAWS]
     assert not np.array_equal(renders[0]["vision"], renders[1]["vision"])  # the draws differ
     truth_f = hand_features(recorded)
@@ -156,3 +155,28 @@ def test_recorded_data_has_no_ceilings(tmp_path):
     config = config_lib.load("vision_tactile_action", ["data.image_size=32"])
     with pytest.raises(ceilings.CeilingError, match="recorded data has no information ceilings"):
         ceilings.ceilings(config, root=tmp_path, progress=False)
+
+
+def test_hidden_paths_leave_out_what_present_inputs_reveal():
+    # Vision shows the finger's motion: without action a tactile oracle that sees vision
+    # still knows it; without vision an imprint in the context frame shows the screw itself.
+    assert ceilings.hidden_paths("tactile", "no_action") == ()
+    assert ceilings.hidden_paths("tactile", "no_condition") == (
+        "object",
+        "contact",
+        "dynamics_stream",
+    )
+    assert ceilings.hidden_paths("tactile", "none", imprint=True) == (
+        "object.mu",
+        "object.mode",
+        "object.a_roll",
+        "dynamics_stream",
+        "motion",
+    )
+    assert ceilings.hidden_paths("vision", "none", imprint=True) == (
+        "object.mu",
+        "object.mode",
+        "object.a_roll",
+        "dynamics_stream",
+        "motion",
+    )

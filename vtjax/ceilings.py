@@ -60,7 +60,8 @@ from vtjax.progress import Progress
 STREAM = "dynamics_stream"  # the random stream of physics.simulate (stick-slip jitter, drift)
 # Parameters that reach the frames only through the simulated state (sim, kin): the renderers
 # never read them, so worlds differing only in these render equal states to equal frames.
-SIMULATION_ONLY = frozenset({"motion", "object.mu", "object.mode", "object.a_roll", STREAM})
+DYNAMICS = ("object.mu", "object.mode", "object.a_roll")  # the object's hidden dynamics
+SIMULATION_ONLY = frozenset({"motion", *DYNAMICS, STREAM})
 UNRENDERED_STATE = ("actions",)  # kin's TCP readings (with encoder noise): not drawn in frames
 SENSES = ("vision", "tactile")
 # Per target sense, the parameters that each input reveals beyond the target's context frames
@@ -70,16 +71,19 @@ SENSES = ("vision", "tactile")
 REVEALED = {
     "vision": {
         # Touch: the contact state over time, hence the hidden dynamics behind it.
-        "condition": ("object.mu", "object.mode", "object.a_roll", STREAM),
+        "condition": (*DYNAMICS, STREAM),
         "action": ("motion",),
     },
     "tactile": {
-        # Vision: the world motion of finger and object, hence the object, where it lies and
-        # how it moves.
-        "condition": ("object", "contact", STREAM),
+        # Vision: the world motion of finger and object, hence the finger's motion, the object,
+        # where it lies and how it moves.
+        "condition": ("object", "contact", STREAM, "motion"),
         "action": ("motion",),
     },
 }
+# A tactile context frame with an imprint shows the object's shape, size, yaw and place on the
+# gel: of these groups only the hidden dynamics stay unknown (in windows that start in contact).
+IMPRINT_REVEALS = {"object": DYNAMICS, "contact": ()}
 ORACLES = {
     "full": (),
     "no_condition": ("condition",),
@@ -195,9 +199,19 @@ def compose(truth: World, draw: World, hidden: Sequence[str]) -> World:
     return World(params, stream)
 
 
-def hidden_paths(target: str, oracle: str) -> tuple[str, ...]:
-    """The params paths an oracle draws from the prior, for predicting `target`."""
-    return tuple(path for part in ORACLES[oracle] for path in REVEALED[target][part])
+def hidden_paths(target: str, oracle: str, imprint: bool = False) -> tuple[str, ...]:
+    """The params paths an oracle draws from the prior, for predicting `target`: those the
+    missing inputs reveal and the present ones do not. `imprint`: the tactile context frames
+    show contact (IMPRINT_REVEALS)."""
+    missing = ORACLES[oracle]
+    known = {p for part, paths in REVEALED[target].items() if part not in missing for p in paths}
+    hidden = []
+    for path in (p for part in missing for p in REVEALED[target][part]):
+        expanded = (
+            IMPRINT_REVEALS.get(path, (path,)) if imprint and target == "tactile" else (path,)
+        )
+        hidden += [p for p in expanded if p not in known and p not in hidden]
+    return tuple(hidden)
 
 
 class _NoNoise:
@@ -305,49 +319,72 @@ def kernel_weights(
     return best, w / w.sum()
 
 
+class DrawPool:
+    """Prior draws with the `hidden` paths taken from them (the rest from the truth), simulated:
+    their frames (`CleanFrames`) and context features `[M, observed, F]`."""
+
+    def __init__(self, target, truth: World, timing: Timing, hidden, draws, observed: int):
+        shared = {} if SIMULATION_ONLY.issuperset(hidden) else None
+        self.frames, features = [], []
+        for draw in draws:
+            world = compose(truth, draw, hidden)
+            sim, kin = simulate(world, timing)
+            self.frames.append(CleanFrames(target, world.params, sim, kin, timing.size, shared))
+            features.append(
+                [
+                    context_features(target, world.params, sim, kin, timing.size, k)
+                    for k in range(observed)
+                ]
+            )
+        self.features = np.asarray(features)
+
+
 class TrialOracle:
-    """One oracle for one trial: `predict(start, length, context)` gives its frames."""
+    """One oracle (an ORACLES name) for one trial: `predict(start, length, context)` gives its
+    frames. `observed` is how many leading frames can be context frames (default: all)."""
 
     def __init__(
         self,
         target: str,
         truth: World,
         timing: Timing,
-        hidden: Sequence[str],
+        oracle: str,
         draws: Sequence[World],
         keep: int,
+        observed: int | None = None,
     ):
+        self.target, self.truth_world, self.timing = target, truth, timing
+        self.oracle, self.draws, self.keep = oracle, draws, keep
+        self.observed = timing.frames if observed is None else observed
         sim, kin = simulate(truth, timing)
+        self.truth_sim = sim
         self.truth = CleanFrames(target, truth.params, sim, kin, timing.size)
-        self.hidden, self.keep = tuple(hidden), keep
-        if not self.hidden:
-            return
-        frames = range(timing.frames)
         self.truth_features = np.stack(
-            [context_features(target, truth.params, sim, kin, timing.size, k) for k in frames]
+            [
+                context_features(target, truth.params, sim, kin, timing.size, k)
+                for k in range(self.observed)
+            ]
         )
-        shared = {} if SIMULATION_ONLY.issuperset(self.hidden) else None
-        self.worlds, features = [], []
-        for draw in draws:
-            world = compose(truth, draw, self.hidden)
-            w_sim, w_kin = simulate(world, timing)
-            self.worlds.append(CleanFrames(target, world.params, w_sim, w_kin, timing.size, shared))
-            features.append(
-                [
-                    context_features(target, world.params, w_sim, w_kin, timing.size, k)
-                    for k in frames
-                ]
+        self._pools: dict[tuple, DrawPool] = {}
+
+    def pool(self, hidden: tuple[str, ...]) -> DrawPool:
+        if hidden not in self._pools:
+            self._pools[hidden] = DrawPool(
+                self.target, self.truth_world, self.timing, hidden, self.draws, self.observed
             )
-        self.features = np.asarray(features)
+        return self._pools[hidden]
 
     def predict(self, start: int, length: int, context: int) -> tuple[np.ndarray, float]:
         """Frames start + 1 .. start + length - 1 `[length - 1, S, S, 3]` float32 in [0, 1]
         given the first `context` frames, and the effective sample size of the mixture."""
-        if not self.hidden:
+        imprint = bool(np.any(self.truth_sim["contact"][start : start + context]))
+        hidden = hidden_paths(self.target, self.oracle, imprint)
+        if not hidden:
             return self.truth.window(start + 1, length - 1), 1.0
-        best, w = kernel_weights(self.truth_features, self.features, start, context, self.keep)
+        pool = self.pool(hidden)
+        best, w = kernel_weights(self.truth_features, pool.features, start, context, self.keep)
         mixture = sum(
-            wi * self.worlds[i].window(start + 1, length - 1) for i, wi in zip(best, w, strict=True)
+            wi * pool.frames[i].window(start + 1, length - 1) for i, wi in zip(best, w, strict=True)
         )
         return mixture.astype(np.float32), float(1.0 / np.sum(w**2))
 
@@ -427,10 +464,9 @@ def trial_scores(job: TrialJob, draw_source=None) -> tuple[dict, dict]:
     frames = np.stack([job.recorded[s : s + job.seq_len] for s in job.starts])
     frames = frames.astype(np.float32) / np.float32(255)
     out, ess = {}, {}
+    observed = max(job.starts) + job.context
     for name in ORACLES:
-        oracle = TrialOracle(
-            job.target, job.truth, job.timing, hidden_paths(job.target, name), draws, job.keep
-        )
+        oracle = TrialOracle(job.target, job.truth, job.timing, name, draws, job.keep, observed)
         predicted = [oracle.predict(s, job.seq_len, job.context) for s in job.starts]
         out[name] = window_scores(np.stack([p for p, _ in predicted]), frames)
         ess[name] = [size for _, size in predicted]
