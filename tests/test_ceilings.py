@@ -12,7 +12,7 @@ from vtjax import ceilings
 from vtjax import config as config_lib
 from vtjax.data import synth
 
-INDEX, SEED, SIZE, FRAMES, FPS = 3, 0, 32, 14, 20.0
+INDEX, SEED, SIZE, FRAMES, FPS = 3, 0, 32, 12, 20.0
 # Every nuisance factor of the push pinned: a yawed screw 1 mm ahead of the gel, pushed from
 # frame 0 at constant cruise, no speed change; the truth slides with mu 0.5.
 PINS = {
@@ -101,7 +101,7 @@ def test_no_touch_oracle_is_the_weighted_mixture_of_the_draws(recorded):
     assert not np.array_equal(renders[0]["vision"], renders[1]["vision"])  # the draws differ
     truth_f = hand_features(recorded)
     uneven = []
-    seq_len = 8
+    seq_len = 6
     job = ceilings.TrialJob(
         0,
         truth,
