@@ -180,3 +180,25 @@ def test_hidden_paths_leave_out_what_present_inputs_reveal():
         "dynamics_stream",
         "motion",
     )
+
+
+def test_ceiling_rows_pick_the_experiments_oracle_and_gaps():
+    def scored(value):
+        return {s: {"mean": value} for s in ceilings.SCORES}
+
+    report = {
+        "variants": {
+            "full": scored(1.0),
+            "no_condition": scored(2.0),
+            "no_action": scored(5.0),
+            "none": scored(7.0),
+            "copy_last_frame": scored(9.0),
+        },
+        "gaps": {gap: {"mae_moving": {"mean": gap}} for gap in ceilings.GAPS},
+    }
+    rows = ceilings.ceiling_rows(report, condition_used=False, use_action=True)  # vision_action
+    assert rows["oracle"] == "no_condition" and rows["scores"]["mae"] == 2.0
+    assert rows["condition_gap"]["mae_moving"]["mean"] == "condition_with_action"
+    assert rows["action_gap"]["mae_moving"]["mean"] == "action_without_condition"
+    assert ceilings.recovered_share(0.004, 0.030, 0.029) == pytest.approx(0.25)
+    assert ceilings.recovered_share(0.0, 0.030, 0.029) is None

@@ -529,7 +529,6 @@ def ceilings(
                 seed,
             )
         )
-    started = time.perf_counter()
     accumulator = attribution.TrialAccumulator(len(names), d.seq_len - 1)
     ess: dict[str, list] = {name: [] for name in ORACLES}
     score = functools.partial(trial_scores, draw_source=draw_source)
@@ -570,7 +569,6 @@ def ceilings(
         "variants": variants,
         "gaps": gaps(variants),
         "ess": {name: float(np.mean(v)) for name, v in ess.items()},
-        "seconds": time.perf_counter() - started,
         "definitions": DEFINITIONS,
     }
 
@@ -668,6 +666,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse(sys.argv[1:] if argv is None else argv)
+    started = time.perf_counter()
     try:
         config = config_lib.load(args.config, args.set)
         report = ceilings(
@@ -683,7 +682,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(format_table(report))
-    print(f"{report['seconds']:.1f} s")
+    print(f"{time.perf_counter() - started:.1f} s")
     if args.out:
         path = pathlib.Path(args.out) / "ceilings.json"
         path.parent.mkdir(parents=True, exist_ok=True)
