@@ -402,6 +402,21 @@ def window_scores(prediction: np.ndarray, frames: np.ndarray) -> dict[str, np.nd
     }
 
 
+def read_dataset_meta(root: pathlib.Path) -> dict:
+    """`root/dataset.json`, or a DataError that names it."""
+    path = root / "dataset.json"
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as err:
+        raise data_lib.DataError(
+            f"{path}: cannot read the dataset description ({err}). Fix: pass a dataset folder "
+            "(--data) or a config whose data is generated."
+        ) from None
+    if not isinstance(meta, dict):
+        raise data_lib.DataError(f"{path}: not a JSON object. Fix: pass a dataset folder.")
+    return meta
+
+
 def generator_timing(dataset_meta: dict, root, image_size: int) -> Timing:
     """The generated dataset's frames, rate and size; CeilingError for recorded data."""
     generator = dataset_meta.get("generator")
@@ -501,7 +516,7 @@ def ceilings(
     target = config.model.target
     condition = next(s for s in SENSES if s != target)
     root = pathlib.Path(root) if root else run_lib.dataset_root(config)
-    dataset_meta = json.loads((root / "dataset.json").read_text(encoding="utf-8"))
+    dataset_meta = read_dataset_meta(root)
     timing = generator_timing(dataset_meta, root, config.data.image_size)
     run_data = run_lib.setup_data(config, root)
     names = run_data.splits[split]
