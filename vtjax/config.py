@@ -77,6 +77,9 @@ class ModelConfig:
     `action_offset` = 1 feeds the action of the predicted frame t+1 at step t.
     `compute_dtype` is the dtype convolutions and matmuls compute in ("bfloat16" for mixed
     precision); parameters, optimiser state, loss and metrics stay float32.
+    `conv_algorithm` is how the stride-1 3x3 and 5x5 convolutions (the ConvLSTM gates) run:
+    "direct", "winograd" (F(4x4, r x r) minimal filtering, fewer multiplies, more rounding) or
+    "auto" (Winograd where it measured faster; docs/speed.md).
     """
 
     target: str = "vision"
@@ -94,6 +97,7 @@ class ModelConfig:
     unroll: bool = False
     remat: bool = False
     compute_dtype: str = "float32"
+    conv_algorithm: str = "direct"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -226,6 +230,12 @@ def validate(config: Config) -> None:
     _fail(
         m.compute_dtype in COMPUTE_DTYPES,
         f"model.compute_dtype={m.compute_dtype!r}: choose one of {COMPUTE_DTYPES}",
+    )
+    from vtjax.winograd import ALGORITHMS
+
+    _fail(
+        m.conv_algorithm in ALGORITHMS,
+        f"model.conv_algorithm={m.conv_algorithm!r}: choose one of {ALGORITHMS}",
     )
     _fail(
         d.image_size >= min_image_size() and d.image_size % 8 == 0,

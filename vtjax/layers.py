@@ -26,6 +26,8 @@ import jax.numpy as jnp
 from jax import lax
 from jax.ad_checkpoint import checkpoint_name
 
+from vtjax import winograd
+
 Padding = tuple[tuple[int, int], tuple[int, int]]
 DIMENSIONS = ("NHWC", "HWIO", "NHWC")
 CONV_OUTPUT = "conv_output"
@@ -156,12 +158,23 @@ def init_conv(
     return params
 
 
-def conv(params: dict, x: jax.Array, stride: int = 1, dtype=jnp.float32) -> jax.Array:
+def conv(
+    params: dict, x: jax.Array, stride: int = 1, dtype=jnp.float32, algorithm: str = "direct"
+) -> jax.Array:
     """TF "SAME" convolution `[B, H, W, I] -> [B, ceil(H/s), ceil(W/s), O]` (+ bias if present),
-    computed in `dtype`, float32 out."""
+    computed in `dtype`, float32 out.
+
+    `algorithm` is `model.conv_algorithm`: "direct" (`conv2d`), "winograd" or "auto"
+    (`vtjax.winograd.tile_size` decides per convolution from its shape; docs/speed.md). Winograd
+    takes autodiff's gradient, not `conv2d`'s custom VJP: it runs no convolution.
+    """
     kh, kw = params["kernel"].shape[:2]
-    padding = (same_padding(x.shape[1], kh, stride), same_padding(x.shape[2], kw, stride))
-    y = conv2d(x.astype(dtype), params["kernel"].astype(dtype), stride, padding)
+    m = winograd.tile_size(algorithm, kh, stride, x.shape[1], x.shape[2], dtype)
+    if m is not None and kh == kw:
+        y = winograd.conv2d_same(x.astype(dtype), params["kernel"].astype(dtype), m)
+    else:
+        padding = (same_padding(x.shape[1], kh, stride), same_padding(x.shape[2], kw, stride))
+        y = conv2d(x.astype(dtype), params["kernel"].astype(dtype), stride, padding)
     if "bias" in params:
         y = y + params["bias"]
     return checkpoint_name(y, CONV_OUTPUT)
@@ -233,16 +246,18 @@ def conv_lstm(
     epsilon: float,
     forget_bias: float = 1.0,
     dtype=jnp.float32,
+    algorithm: str = "direct",
 ):
     """One ConvLSTM step (Finn et al.'s `basic_conv_lstm_cell`).
 
     x `[B, H, W, I]`, state (c, h) `[B, H, W, C]`. Gates i, j, f, o from a 5x5 SAME conv of
-    concat([x, h]) (computed in `dtype`); c' = c sigmoid(f + 1) + sigmoid(i) tanh(j),
-    h' = tanh(c') sigmoid(o). Returns (LayerNorm(h'), (c', h')): the recurrent h stays
-    un-normalised; the state is float32.
+    concat([x, h]) (computed in `dtype` by `algorithm`, see `conv`);
+    c' = c sigmoid(f + 1) + sigmoid(i) tanh(j), h' = tanh(c') sigmoid(o). Returns
+    (LayerNorm(h'), (c', h')): the recurrent h stays un-normalised; the state is float32.
     """
     c, h = state
-    gates = conv(params["gates"], jnp.concatenate([x.astype(dtype), h.astype(dtype)], -1), 1, dtype)
+    xh = jnp.concatenate([x.astype(dtype), h.astype(dtype)], -1)
+    gates = conv(params["gates"], xh, 1, dtype, algorithm)
     i, j, f, o = jnp.split(gate_activations(gates, forget_bias), 4, axis=-1)
     c_new = c * f + i * j
     h_new = jnp.tanh(c_new) * o

@@ -31,7 +31,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from vtjax import cdna, layers
+from vtjax import cdna, layers, winograd
 from vtjax.config import Config
 
 # Encoder stages: (kind, name, kernel, base channels, layer-normed). "conv" stages have stride 2.
@@ -108,14 +108,14 @@ def _zero_stage_states(stages, batch, size, in_channels, width, skips=None) -> d
     }
 
 
-def _run_stages(params, stages, x, states, epsilon, dtype, skips=None):
-    """Applies a stage list (convolutions in `dtype`). Returns (output, new LSTM states,
-    outputs of the conv stages)."""
+def _run_stages(params, stages, x, states, epsilon, dtype, algorithm, skips=None):
+    """Applies a stage list (convolutions in `dtype`, the ConvLSTM gates by `algorithm`).
+    Returns (output, new LSTM states, outputs of the conv stages)."""
     new_states, conv_outputs = {}, {}
     for kind, name, _, _, normed in stages:
         if kind == "lstm":
             x, new_states[name] = layers.conv_lstm(
-                params[name], x, states[name], epsilon, dtype=dtype
+                params[name], x, states[name], epsilon, dtype=dtype, algorithm=algorithm
             )
             continue
         if kind == "skip":
@@ -211,6 +211,37 @@ def zero_state(config: Config, batch: int) -> dict:
     return state
 
 
+def conv_algorithms(config: Config) -> dict[str, str]:
+    """How each stride-1 3x3-or-larger convolution runs under `model.conv_algorithm`:
+    `{"target_encoder/lstm1/gates": "winograd F(4x4,5x5)" or "direct", ...}`, what a run's
+    metadata records (`vtjax.winograd.tile_size` decides; the others are always direct)."""
+    model, size, width = config.model, config.data.image_size, config.model.width
+    dtype = jnp.dtype(model.compute_dtype)
+
+    def choice(resolution: int, kernel: int) -> str:
+        m = winograd.tile_size(model.conv_algorithm, kernel, 1, resolution, resolution, dtype)
+        return winograd.describe(m, kernel)
+
+    def lstm_stages(prefix, stages, resolution, in_channels, skips=None):
+        return {
+            f"{prefix}/{stage[1]}/gates": choice(res, stage[2])
+            for stage, _, _, res in _stage_shapes(stages, resolution, in_channels, width, skips)
+            if stage[0] == "lstm"
+        }
+
+    latent = scaled(LATENT_CHANNELS, width)
+    concat_channels = latent * (1 + (model.condition != "none"))
+    out = lstm_stages("target_encoder", TARGET_ENCODER, size, 3)
+    if model.condition != "none":
+        out |= lstm_stages("condition_encoder", CONDITION_ENCODER, size, 3)
+    if model.fusion == "conv":
+        out["fusion/conv"] = choice(size // 8, 3)
+    elif model.fusion == "convlstm_cbam":
+        out |= lstm_stages("fusion", _fusion_stages(model), size // 8, concat_channels)
+    out |= lstm_stages("mask_decoder", MASK_DECODER, size // 8, latent, _skip_channels(width))
+    return out
+
+
 def step(params: dict, config: Config, state: dict, frame, condition_frame, action):
     """One prediction step.
 
@@ -223,9 +254,16 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
     model = config.model
     eps = model.layer_norm_epsilon
     dtype = jnp.dtype(model.compute_dtype)
+    algorithm = model.conv_algorithm
     new_state = {}
     target_latent, new_state["target_encoder"], skips = _run_stages(
-        params["target_encoder"], TARGET_ENCODER, frame, state["target_encoder"], eps, dtype
+        params["target_encoder"],
+        TARGET_ENCODER,
+        frame,
+        state["target_encoder"],
+        eps,
+        dtype,
+        algorithm,
     )
     fused = target_latent
     if model.condition != "none":
@@ -236,13 +274,16 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
             state["condition_encoder"],
             eps,
             dtype,
+            algorithm,
         )
         fused = jnp.concatenate([target_latent, condition_latent], axis=-1)
     if model.fusion == "conv":
-        fused = jax.nn.relu(layers.conv(params["fusion"]["conv"], fused, dtype=dtype))
+        fused = jax.nn.relu(
+            layers.conv(params["fusion"]["conv"], fused, dtype=dtype, algorithm=algorithm)
+        )
     elif model.fusion == "convlstm_cbam":
         fused, new_state["fusion"], _ = _run_stages(
-            params["fusion"], _fusion_stages(model), fused, state["fusion"], eps, dtype
+            params["fusion"], _fusion_stages(model), fused, state["fusion"], eps, dtype, algorithm
         )
         fused, attention = layers.cbam(params["fusion"]["cbam"], fused, dtype, return_gates=True)
     if model.use_action:
@@ -257,7 +298,14 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
     transformed = cdna.apply_kernels_shifted(frame, kernels, dtype)
 
     decoded, new_state["mask_decoder"], _ = _run_stages(
-        params["mask_decoder"], MASK_DECODER, latent, state["mask_decoder"], eps, dtype, skips
+        params["mask_decoder"],
+        MASK_DECODER,
+        latent,
+        state["mask_decoder"],
+        eps,
+        dtype,
+        algorithm,
+        skips,
     )
     logits = layers.conv(params["mask_decoder"]["logits"], decoded, dtype=dtype)
     masks = jax.nn.softmax(logits, axis=-1)

@@ -44,7 +44,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh
 
-from vtjax import checkpoint, compiler, data, distributed, lock
+from vtjax import checkpoint, compiler, data, distributed, lock, predictor
 from vtjax import config as config_lib
 from vtjax import state as state_lib
 from vtjax.config import Config
@@ -375,6 +375,7 @@ def run_meta(
         "val": val,
         "vtjax_version": __version__,
         "compiler": compiler.describe(),
+        "conv_algorithms": predictor.conv_algorithms(config),
         "device_count": devices,
         "process_count": processes,
     }
