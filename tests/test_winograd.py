@@ -119,13 +119,14 @@ def test_winograd_gradients_inside_scan(m):
 
 def test_tile_size_rule():
     f32 = jnp.float32
-    assert winograd.tile_size("direct", 5, 1, 32, 32, f32) is None
-    assert winograd.tile_size("winograd", 5, 1, 4, 4, f32) == winograd.TILE
-    assert winograd.tile_size("winograd", 5, 2, 32, 32, f32) is None  # stride 2: direct
-    assert winograd.tile_size("winograd", 1, 1, 32, 32, f32) is None  # 1x1: a matmul already
-    assert winograd.tile_size("auto", 5, 1, 16, 16, f32) == winograd.TILE
-    assert winograd.tile_size("auto", 5, 1, 8, 8, f32) is None
-    assert winograd.tile_size("auto", 5, 1, 16, 16, jnp.bfloat16) is None
+    assert winograd.tile_size("direct", 5, 1, 32, 32, 64, f32) is None
+    assert winograd.tile_size("winograd", 5, 1, 4, 4, 8, f32) == winograd.TILE
+    assert winograd.tile_size("winograd", 5, 2, 32, 32, 64, f32) is None  # stride 2: direct
+    assert winograd.tile_size("winograd", 1, 1, 32, 32, 64, f32) is None  # 1x1: a matmul
+    assert winograd.tile_size("auto", 5, 1, 16, 16, 64, f32) == winograd.TILE
+    assert winograd.tile_size("auto", 5, 1, 8, 8, 64, f32) is None
+    assert winograd.tile_size("auto", 5, 1, 16, 16, 32, f32) is None
+    assert winograd.tile_size("auto", 5, 1, 16, 16, 64, jnp.bfloat16) is None
     with pytest.raises(C.ConfigError, match="model.conv_algorithm='fast'"):
         C.replace(C.Config(), model={"conv_algorithm": "fast"})
 
@@ -136,16 +137,20 @@ def test_conv_algorithms_lists_every_gate():
     shapes = jax.eval_shape(lambda key: model.init_params(config, key), jax.random.key(0))
     names = {k.removesuffix("/kernel") for k in model.param_shapes(shapes)}
     assert set(chosen) == {k for k in names if k.endswith("/gates")}
-    # The 32x32 and 16x16 maps take Winograd, the 8x8 one (the fusion's) not.
+    # The 32x32 and 16x16 maps (64-128 input channels) take Winograd, the 8x8 one (the
+    # fusion's) not; the quickstart's gates (16-32 input channels) are all direct.
     winograd_layers = {k for k, v in chosen.items() if v == "winograd F(4x4,5x5)"}
     assert winograd_layers == set(chosen) - {"fusion/lstm1/gates"}
     assert chosen["fusion/lstm1/gates"] == "direct"
+    quickstart = C.replace(C.load("configs/quickstart"), model={"conv_algorithm": "auto"})
+    assert set(predictor.conv_algorithms(quickstart).values()) == {"direct"}
 
 
-def test_auto_model_matches_direct():
-    """A 32x32 width-1/8 model, 5 frames: "auto" (Winograd on the 16x16 gates) gives the
-    rollout of "direct" to 1e-5 and the gradients of a random functional of it to 1e-4 of each
-    parameter's largest entry (the parity tolerances), in one compiled program per config."""
+def test_winograd_model_matches_direct():
+    """A 32x32 width-1/8 model, 5 frames: "winograd" (on every gate; "auto" picks a subset of
+    them, none at this size) gives the rollout of "direct" to 1e-5 and the gradients of a random
+    functional of it to 1e-4 of each parameter's largest entry (the parity tolerances), in one
+    compiled program per config."""
     size, steps = 32, 5
     direct = C.replace(
         C.Config(),
@@ -153,8 +158,8 @@ def test_auto_model_matches_direct():
         model={"width": 0.125},
         train={"context_frames": 2},
     )
-    auto = C.replace(direct, model={"conv_algorithm": "auto"})
-    assert "winograd F(4x4,5x5)" in predictor.conv_algorithms(auto).values()
+    auto = C.replace(direct, model={"conv_algorithm": "winograd"})
+    assert set(predictor.conv_algorithms(auto).values()) == {"winograd F(4x4,5x5)"}
     rng = np.random.default_rng(0)
     batch = {
         "vision": jnp.asarray(rng.random((2, steps, size, size, 3)), jnp.float32),

@@ -169,7 +169,7 @@ def conv(
     takes autodiff's gradient, not `conv2d`'s custom VJP: it runs no convolution.
     """
     kh, kw = params["kernel"].shape[:2]
-    m = winograd.tile_size(algorithm, kh, stride, x.shape[1], x.shape[2], dtype)
+    m = winograd.tile_size(algorithm, kh, stride, *x.shape[1:], dtype)
     if m is not None and kh == kw:
         y = winograd.conv2d_same(x.astype(dtype), params["kernel"].astype(dtype), m)
     else:

@@ -218,14 +218,16 @@ def conv_algorithms(config: Config) -> dict[str, str]:
     model, size, width = config.model, config.data.image_size, config.model.width
     dtype = jnp.dtype(model.compute_dtype)
 
-    def choice(resolution: int, kernel: int) -> str:
-        m = winograd.tile_size(model.conv_algorithm, kernel, 1, resolution, resolution, dtype)
+    def choice(resolution: int, kernel: int, channels: int) -> str:
+        algorithm = model.conv_algorithm
+        m = winograd.tile_size(algorithm, kernel, 1, resolution, resolution, channels, dtype)
         return winograd.describe(m, kernel)
 
     def lstm_stages(prefix, stages, resolution, in_channels, skips=None):
-        return {
-            f"{prefix}/{stage[1]}/gates": choice(res, stage[2])
-            for stage, _, _, res in _stage_shapes(stages, resolution, in_channels, width, skips)
+        shapes = _stage_shapes(stages, resolution, in_channels, width, skips)
+        return {  # a gate convolution's input is [x, h]: cin + cout channels
+            f"{prefix}/{stage[1]}/gates": choice(res, stage[2], cin + cout)
+            for stage, cin, cout, res in shapes
             if stage[0] == "lstm"
         }
 
@@ -235,7 +237,7 @@ def conv_algorithms(config: Config) -> dict[str, str]:
     if model.condition != "none":
         out |= lstm_stages("condition_encoder", CONDITION_ENCODER, size, 3)
     if model.fusion == "conv":
-        out["fusion/conv"] = choice(size // 8, 3)
+        out["fusion/conv"] = choice(size // 8, 3, concat_channels)
     elif model.fusion == "convlstm_cbam":
         out |= lstm_stages("fusion", _fusion_stages(model), size // 8, concat_channels)
     out |= lstm_stages("mask_decoder", MASK_DECODER, size // 8, latent, _skip_channels(width))

@@ -156,25 +156,29 @@ TILE = 4
 multiplies of F(4x4, 5x5) and expands the input 9x instead of 4x in its transform; it measured
 slower than the direct convolution for every gate shape of the quickstart and 64x64 models."""
 AUTO_MIN_SIZE = 16
-"""Smallest height and width at which "auto" picks Winograd: F(4x4, 5x5) forward and backward
-measured 0.53-0.67x the direct time at 16x16 and 32x32, but 1.6-2.8x at 8x8."""
+AUTO_MIN_CHANNELS = 64
+"""Smallest height and width, and input channels, at which "auto" picks Winograd. Measured
+(docs/speed.md), forward and both gradients: alone, F(4x4, 5x5) took 0.53-0.67x the direct
+time on 16x16 and 32x32 maps but 1.6-2.8x on 8x8 ones; in a 14-step `lax.scan` with the
+rollout's checkpoint policy, 0.67x and 0.81x with 64 input channels (32x32 and 16x16, batch 8),
+but 1.19x and 1.27x with 16 and 32 (16x16, batch 4, the quickstart's gates)."""
 
 
 def tile_size(
-    algorithm: str, kernel: int, stride: int, height: int, width: int, dtype
+    algorithm: str, kernel: int, stride: int, height: int, width: int, channels: int, dtype
 ) -> int | None:
-    """The output tile m a "SAME" `kernel x kernel` convolution of an `[B, height, width, I]`
-    input runs with under `algorithm`, or None for the direct convolution. Winograd applies to
-    stride 1 and odd kernels of 3 or more; "auto" also needs float32 (bfloat16 operands would
-    round the transformed values, which the error measurements do not cover) and maps of at
-    least `AUTO_MIN_SIZE`."""
+    """The output tile m a "SAME" `kernel x kernel` convolution of an `[B, height, width,
+    channels]` input runs with under `algorithm`, or None for the direct convolution. Winograd
+    applies to stride 1 and odd kernels of 3 or more; "auto" also needs float32 (bfloat16
+    operands would round the transformed values, which the error measurements do not cover),
+    maps of at least `AUTO_MIN_SIZE` and `AUTO_MIN_CHANNELS` input channels."""
     if algorithm not in ALGORITHMS:
         raise ValueError(f"conv algorithm {algorithm!r}: choose one of {ALGORITHMS}")
     if algorithm == "direct" or stride != 1 or kernel < 3 or kernel % 2 == 0:
         return None
     if algorithm == "winograd":
         return TILE
-    small = min(height, width) < AUTO_MIN_SIZE
+    small = min(height, width) < AUTO_MIN_SIZE or channels < AUTO_MIN_CHANNELS
     return None if small or jnp.dtype(dtype) != jnp.float32 else TILE
 
 
