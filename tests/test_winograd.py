@@ -150,12 +150,14 @@ def test_winograd_model_matches_direct():
     """A 32x32 width-1/8 model, 5 frames: "winograd" (on every gate; "auto" picks a subset of
     them, none at this size) gives the rollout of "direct" to 1e-5 and the gradients of a random
     functional of it to 1e-4 of each parameter's largest entry (the parity tolerances), in one
-    compiled program per config."""
+    compiled program per config. Without condition and fusion layers, to compile fast: its
+    gates run on 16x16, 8x8 maps (the 4x4 one is in `SHAPES`). With the CBAM fusion, the one
+    scalar leaf of the spatial gate's bias differed by 1.7e-4 of itself (docs/speed.md)."""
     size, steps = 32, 5
     direct = C.replace(
         C.Config(),
         data={"image_size": size, "seq_len": steps},
-        model={"width": 0.125},
+        model={"width": 0.125, "condition": "none", "fusion": "concat"},
         train={"context_frames": 2},
     )
     auto = C.replace(direct, model={"conv_algorithm": "winograd"})

@@ -161,7 +161,9 @@ AUTO_MIN_CHANNELS = 64
 (docs/speed.md), forward and both gradients: alone, F(4x4, 5x5) took 0.53-0.67x the direct
 time on 16x16 and 32x32 maps but 1.6-2.8x on 8x8 ones; in a 14-step `lax.scan` with the
 rollout's checkpoint policy, 0.67x and 0.81x with 64 input channels (32x32 and 16x16, batch 8),
-but 1.19x and 1.27x with 16 and 32 (16x16, batch 4, the quickstart's gates)."""
+but 1.19x and 1.27x with 16 and 32 (16x16, batch 4, the quickstart's gates). The whole 64x64
+train step under this rule measured 1.28x the direct one on a heavily loaded machine (3 rounds),
+so "auto" is not the default."""
 
 
 def tile_size(
