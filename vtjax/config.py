@@ -88,6 +88,9 @@ class ModelConfig:
     adds the condition encoder's features to the mask decoder's skips, `cbam_min_hidden` is the
     least hidden width of CBAM's channel MLP; their defaults are the paper's model
     (docs/model.md, section 8).
+    `conv_algorithm` is how the stride-1 3x3 and 5x5 convolutions (the ConvLSTM gates) run:
+    "direct", "winograd" (F(4x4, r x r) minimal filtering, fewer multiplies, more rounding) or
+    "auto" (Winograd where it measured faster; docs/speed.md).
     """
 
     target: str = "vision"
@@ -108,6 +111,7 @@ class ModelConfig:
     unroll: bool = False
     remat: bool = False
     compute_dtype: str = "float32"
+    conv_algorithm: str = "direct"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -250,6 +254,12 @@ def validate(config: Config) -> None:
     _fail(
         m.compute_dtype in COMPUTE_DTYPES,
         f"model.compute_dtype={m.compute_dtype!r}: choose one of {COMPUTE_DTYPES}",
+    )
+    from vtjax.winograd import ALGORITHMS
+
+    _fail(
+        m.conv_algorithm in ALGORITHMS,
+        f"model.conv_algorithm={m.conv_algorithm!r}: choose one of {ALGORITHMS}",
     )
     _fail(
         d.image_size >= min_image_size() and d.image_size % 8 == 0,
