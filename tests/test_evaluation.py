@@ -15,7 +15,7 @@ from _run_helpers import load_cli
 from PIL import Image
 from skimage.metrics import structural_similarity
 
-from vtjax import attribution, checkpoint, data, model, prediction, scores
+from vtjax import attribution, checkpoint, data, model, prediction, reports, scores
 from vtjax import config as config_lib
 from vtjax import run as run_lib
 
@@ -85,7 +85,11 @@ def test_the_printed_table_compares_model_and_copy_last_frame(trained, capsys):
     printed = capsys.readouterr().out
     for method in ("model", "copy_last_frame", "shuffled_action"):
         assert method in printed
-    assert "copy_last_frame on MAE" in printed
+    header = next(line for line in printed.splitlines() if "PSNR" in line)
+    assert header.split() == ["MAE", "moving", "MAE", "SSIM", "PSNR"]
+    (verdict,) = [line for line in printed.splitlines() if line.startswith("model ")]
+    assert " copy_last_frame on moving-region MAE: " in verdict
+    assert "copy_last_frame on whole-frame MAE" in printed
     table = printed[printed.index("attribution, test split") :].splitlines()
     assert "| MAE | minus model (95 % CI) | moving MAE | minus model (95 % CI) |" in table[1]
     rows = {line.split(" | ")[0].strip("| "): line for line in table[3:] if line.startswith("|")}
@@ -121,9 +125,10 @@ def test_copy_last_frame_equals_an_independent_computation(evaluated, run_meta):
     np.testing.assert_allclose(copy["psnr"], np.mean(psnr, axis=0), rtol=1e-4)
 
 
-def direct_mae(trained, meta: dict, zero_condition: bool = False):
-    """MAE `[windows, steps]` of a direct rollout of the best checkpoint over every test window
-    (the tactile condition set to 0 if `zero_condition`), and each window's trial name."""
+def direct_rollout(trained, meta: dict, zero_condition: bool = False):
+    """A direct rollout of the best checkpoint over every test window (the tactile condition
+    set to 0 if `zero_condition`): predictions `[windows, steps, H, W, 3]`, the vision windows
+    `[windows, T, H, W, 3]` (float32, as the model reads them) and each window's trial name."""
     params, config, _, kind = run_lib.restore_best(trained)
     assert kind == "best"
     stats = data.ActionStats.from_dict(meta["action_stats"])
@@ -138,8 +143,31 @@ def direct_mae(trained, meta: dict, zero_condition: bool = False):
     )
     batch = {"vision": vision, "tactile": tactile.astype(np.float32), "action": actions}
     prediction = np.asarray(model.jit_rollout(params, config, batch, context_frames=1))
-    mae = np.abs(prediction - vision[:, 1:]).mean(axis=(2, 3, 4))
-    return mae, [t.name for t, _, _ in windows]
+    return prediction, vision, [t.name for t, _, _ in windows]
+
+
+def direct_mae(trained, meta: dict, zero_condition: bool = False):
+    """MAE `[windows, steps]` of `direct_rollout`, and each window's trial name."""
+    prediction, vision, trials = direct_rollout(trained, meta, zero_condition)
+    return np.abs(prediction - vision[:, 1:]).mean(axis=(2, 3, 4)), trials
+
+
+def moving_mae_loop(prediction: np.ndarray, windows: np.ndarray) -> list[float]:
+    """Per-step moving-region MAE by a direct loop (docs/experiments.md): per window, the
+    pixels whose ground truth departs from frame 0 by more than 8/255 in some channel at some
+    step; windows without one are left out."""
+    threshold = np.float32(8 / 255)
+    sums, count = np.zeros(prediction.shape[1]), 0
+    for predicted, window in zip(prediction, windows, strict=True):
+        moving = np.zeros(window.shape[1:3], bool)
+        for frame in window:
+            moving |= (np.abs(frame - window[0]) > threshold).any(axis=-1)
+        if not moving.any():
+            continue
+        count += 1
+        for k in range(prediction.shape[1]):
+            sums[k] += np.abs(predicted[k] - window[k + 1])[moving].mean()
+    return list(sums / count)
 
 
 def per_trial(mae: np.ndarray, trials: list[str], names: list[str]) -> np.ndarray:
@@ -151,6 +179,50 @@ def test_model_scores_equal_a_direct_rollout_of_the_best_checkpoint(evaluated, t
     _, report = evaluated
     mae, _ = direct_mae(trained, run_meta)
     np.testing.assert_allclose(report["model"]["mae"], mae.mean(axis=0), rtol=1e-4)
+
+
+def test_moving_region_mae_equals_a_direct_loop_over_the_same_windows(evaluated, trained, run_meta):
+    out, report = evaluated
+    prediction, vision, _ = direct_rollout(trained, run_meta)
+    model_moving = moving_mae_loop(prediction, vision)
+    copy = np.repeat(vision[:, :1], STEPS, axis=1)  # one context frame: the copy is frame 0
+    copy_moving = moving_mae_loop(copy, vision)
+    np.testing.assert_allclose(report["model"]["mae_moving"], model_moving, rtol=1e-4)
+    np.testing.assert_allclose(report["copy_last_frame"]["mae_moving"], copy_moving, rtol=1e-5)
+    assert report["model"]["mae_moving_mean"] == pytest.approx(np.mean(model_moving), rel=1e-4)
+    assert "moving_mask" in report["definitions"] and "mae_moving" in report["definitions"]
+    with (out / "per_step.csv").open() as file:
+        table = list(csv.DictReader(file))
+    np.testing.assert_allclose(
+        [float(r["copy_last_frame_mae_moving"]) for r in table], copy_moving, rtol=1e-5
+    )
+
+
+def test_samples_show_the_tactile_input_beside_the_vision_rows(evaluated, run_meta):
+    """samples.png has six labelled rows per sample (vision truth, prediction, tactile input,
+    error map, two thresholds), and each GIF frame's last panel is the tactile frame the model
+    was fed for that step, enlarged."""
+    out, _ = evaluated
+    config = config_lib.from_dict(run_meta["config"])
+    rows = len(reports.sample_row_names(config))
+    assert rows == 6 and "tactile: input" in reports.sample_row_names(config)[2]
+    with Image.open(out / "samples.png") as image:
+        height = image.size[1]
+    assert height == pytest.approx(
+        2 * rows * reports.SAMPLE_TILE_INCHES * reports.SAMPLE_DPI, abs=1
+    )
+    dataset = data.load_dataset(run_meta["data_root"], 32)
+    gif = sorted(out.glob("sample0_*.gif"))[0]
+    _, trial, start = gif.stem.split("_", 2)
+    tactile = dataset.trials[trial].tactile[int(start) :].astype(np.int16)
+    tile = 128  # 32-pixel frames enlarged 4 times
+    with Image.open(gif) as frames:
+        for k in range(STEPS):
+            frames.seek(k)
+            picture = np.asarray(frames.convert("RGB")).astype(np.int16)
+            crop = picture[reports.GIF_HEADER :, 3 * tile :]
+            fed = np.repeat(np.repeat(tactile[k], 4, axis=0), 4, axis=1)
+            assert np.abs(crop - fed).mean() < 6, k
 
 
 def test_attribution_is_written_next_to_metrics_and_scores_each_trial_directly(

@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vtjax import compiler, evaluation, metrics, model, rollout, scores, stats
+from vtjax import compiler, evaluation, model, rollout, scores, stats
 from vtjax import run as run_lib
 from vtjax import state as state_lib
 from vtjax.config import Config
@@ -134,16 +134,15 @@ def batch_attribution(params, batch: dict, other, key, *, config: Config, contex
     """`{variant: {score: [B, T-1]}}` with `<score>_n` weights (1 where the region exists)."""
     truth_frames = batch[config.model.target]
     truth = truth_frames[:, 1:]
-    moving = metrics.moving_mask(truth_frames)  # [B, 1, H, W, 1]
-    has_moving = jnp.broadcast_to(jnp.any(moving > 0, axis=(1, 2, 3, 4))[:, None], truth.shape[:2])
     regions = "occlusion_mask" in batch and config.model.target == "vision"
     out = {}
     for variant, prediction in variant_predictions(
         params, config, batch, other, key, context=context, variants=variants
     ).items():
-        frame = scores.frame_scores(prediction, truth)
-        frame["mae_moving"] = metrics.masked_mae(prediction, truth, moving)
-        frame["mae_moving_n"] = has_moving.astype(jnp.float32)
+        frame = {
+            **scores.frame_scores(prediction, truth),
+            **scores.moving_scores(prediction, truth_frames),
+        }
         if regions:
             frame.update(scores.region_scores(prediction, truth, batch["occlusion_mask"][:, 1:]))
         out[variant] = frame

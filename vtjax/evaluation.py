@@ -1,14 +1,14 @@
 """The evaluation protocol (docs/model.md, "Evaluation"): every window of the split is rolled
 out with only its first `eval.context_frames` frames (1 by default, as in the paper) given as
 ground truth; the other frames are the model's own predictions. Each predicted step k = 1..T-1
-is scored with MAE, SSIM and PSNR (`vtjax.metrics`), averaged over windows, and the per-step
-values are averaged again for the means; the baselines of `vtjax.scores` are scored on the same
-windows.
+is scored with MAE, the moving-region MAE, SSIM and PSNR (`vtjax.metrics`), averaged over
+windows, and the per-step values are averaged again for the means; the baselines of
+`vtjax.scores` are scored on the same windows.
 
 `evaluate()` restores the best checkpoint of a run and writes `DIR/eval/` (or
 `DIR/eval-<split>[-occluded]/`): metrics.json, per_step.csv, per_step.png, samples.png and one
-GIF per shown sample (`vtjax.reports`). On a device mesh (`vtjax.distributed`) every process of
-the run scores the windows together and process 0 alone writes and prints the report.
+GIF per shown sample (`vtjax.reports`). On a device mesh (`vtjax.distributed`) every process
+of the run scores the windows together and process 0 alone writes and prints the report.
 """
 
 from __future__ import annotations

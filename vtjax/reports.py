@@ -21,10 +21,10 @@ def write_report(out: pathlib.Path, report: dict, samples: list[dict], config: C
     write_csv(out / "per_step.csv", report)
     plot_per_step(out / "per_step.png", report)
     if samples:
-        plot_samples(out / "samples.png", samples, config.eval.error_thresholds)
+        plot_samples(out / "samples.png", samples, config)
         for index, sample in enumerate(samples):
             name = f"sample{index}_{sample['trial']}_{sample['start']}.gif"
-            write_gif(out / name, sample_frames(sample))
+            write_gif(out / name, sample_frames(sample, config))
 
 
 def write_csv(path: pathlib.Path, report: dict) -> None:
@@ -42,42 +42,74 @@ def write_csv(path: pathlib.Path, report: dict) -> None:
             writer.writerow([step + 1, *("" if v is None else f"{v:.6g}" for v in row)])
 
 
+# Two means closer than this fraction of the baseline's are a tie: the verdict says "ties".
+TIE_FRACTION = 0.01
+DIGITS = 4  # decimals of the MAE columns and of the verdict
+LABELS = {"mae": "whole-frame MAE", "mae_moving": "moving-region MAE"}
+
+
+def comparison(value: float, baseline: float, digits: int = DIGITS) -> str:
+    """ "beats", "ties" or "trails" for a lower-is-better score against a baseline's: a tie when
+    the two print the same at `digits` decimals or differ by at most `TIE_FRACTION` of the
+    baseline."""
+    if round(value, digits) == round(baseline, digits):
+        return "ties"
+    if abs(value - baseline) <= TIE_FRACTION * abs(baseline):
+        return "ties"
+    return "beats" if value < baseline else "trails"
+
+
+def _relation(report: dict, name: str) -> str:
+    """`<verdict> copy_last_frame on <score>: a vs b (+x.x%)` for one MAE score."""
+    value = report["model"][f"{name}_mean"]
+    baseline = report["copy_last_frame"][f"{name}_mean"]
+    change = f" ({100 * (value - baseline) / baseline:+.1f}%)" if baseline else ""
+    return (
+        f"{comparison(value, baseline)} copy_last_frame on {LABELS[name]}: "
+        f"{value:.{DIGITS}f} vs {baseline:.{DIGITS}f}{change}"
+    )
+
+
+def verdict(report: dict) -> str:
+    """The closing line: the model against copy-last-frame on the moving-region MAE, the metric
+    that the inputs under test can move (docs/experiments.md), then on the whole-frame MAE.
+    Without a moving pixel in the split, the whole-frame MAE alone, saying so."""
+    if report["model"]["mae_moving_mean"] is None:
+        return f"model {_relation(report, 'mae')} (no moving pixel in this split)"
+    return f"model {_relation(report, 'mae_moving')}; {_relation(report, 'mae')}"
+
+
 def format_table(report: dict) -> str:
-    """The summary printed at the end of `evaluate.py`."""
+    """The summary printed at the end of `evaluate.py` (and `train.py`)."""
     lines = [
         f"{report['split']} split: {report['windows']} windows of {report['steps']} predicted "
         f"steps, context {report['definitions']['context_frames']}, checkpoint "
         f"{report['checkpoint']['kind']} (step {report['checkpoint']['step']})"
         + (", occluded" if report["occluded"] else ""),
-        f"{'':18}{'MAE':>9}{'SSIM':>9}{'PSNR':>9}",
+        f"{'':18}{'MAE':>9}{'moving MAE':>12}{'SSIM':>9}{'PSNR':>9}",
     ]
     for method in METHODS:
         values = report[method]
         lines.append(
-            f"{method:18}{values['mae_mean']:9.4f}{values['ssim_mean']:9.4f}"
-            f"{values['psnr_mean']:9.2f}"
+            f"{method:18}{values['mae_mean']:9.4f}{_cell(values['mae_moving_mean'], 12)}"
+            f"{values['ssim_mean']:9.4f}{values['psnr_mean']:9.2f}"
         )
     if "mae_inside_mean" in report["model"]:
         lines.append(f"{'occluded box':18}{'MAE in':>9}{'MAE out':>9}{'SSIM in':>9}{'SSIM out':>9}")
         for method in METHODS:
             values = [report[method][f"{n}_mean"] for n in REGION_COLUMNS]
             lines.append(f"{method:18}" + "".join(_cell(v) for v in values))
-    model_mae = report["model"]["mae_mean"]
-    copy_mae = report["copy_last_frame"]["mae_mean"]
-    verdict = "beats" if model_mae < copy_mae else "does NOT beat"
-    lines.append(
-        f"model {verdict} copy_last_frame on MAE: {model_mae:.4f} vs {copy_mae:.4f} "
-        f"({100 * (model_mae - copy_mae) / copy_mae:+.1f}%)"
-    )
+    lines.append(verdict(report))
     return "\n".join(lines)
 
 
-def _cell(value: float | None) -> str:
-    return f"{'n/a':>9}" if value is None else f"{value:9.4f}"
+def _cell(value: float | None, width: int = 9) -> str:
+    return f"{'n/a':>{width}}" if value is None else f"{value:{width}.4f}"
 
 
 def plot_per_step(path: pathlib.Path, report: dict) -> None:
-    """MAE and SSIM against the predicted step, model versus baselines (paper Figures 5, 7, 9)."""
+    """MAE, moving-region MAE and SSIM against the predicted step, model versus baselines
+    (paper Figures 5, 7, 9, and the moving region of docs/experiments.md)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -89,8 +121,9 @@ def plot_per_step(path: pathlib.Path, report: dict) -> None:
         "copy_last_frame": dict(color="tab:gray", linestyle="--"),
         "shuffled_action": dict(color="tab:blue", linestyle=":", marker="x"),
     }
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    for ax, name, label in ((axes[0], "mae", "MAE ↓"), (axes[1], "ssim", "SSIM ↑")):
+    panels = (("mae", "MAE ↓"), ("mae_moving", "moving-region MAE ↓"), ("ssim", "SSIM ↑"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(14, 3.6))
+    for ax, (name, label) in zip(axes, panels, strict=True):
         for method in METHODS:
             values = [np.nan if v is None else v for v in report[method][name]]
             ax.plot(steps, values, label=method, **styles[method])
@@ -117,8 +150,34 @@ def error_masked(prediction: np.ndarray, truth: np.ndarray, threshold: int) -> n
     return out
 
 
-def plot_samples(path: pathlib.Path, samples: list[dict], thresholds: tuple[int, ...]) -> None:
-    """Per sample: ground truth, prediction, error map and thresholded masks over the steps."""
+def sample_row_names(config: Config) -> list[str]:
+    """The row labels of each sample in samples.png, top to bottom."""
+    target, condition = config.model.target, config.model.condition
+    names = [f"{target}: ground truth", f"{target}: prediction"]
+    if condition != "none":
+        names.append(f"{condition}: input\n(fed for this step)")
+    return names + ["|error| (0-0.5)"] + [f"error > {t}/255" for t in config.eval.error_thresholds]
+
+
+def sample_images(sample: dict, k: int, thresholds: tuple[int, ...]) -> list[np.ndarray]:
+    """The images of predicted step k+1 of one sample, in `sample_row_names` order. The
+    condition frame is x_k, the one the model was fed when it predicted frame k+1."""
+    truth = np.clip(sample["truth"][k + 1], 0, 1)
+    prediction = np.clip(sample["prediction"][k], 0, 1)
+    error = np.mean(np.abs(prediction - truth), axis=-1)
+    condition = [np.clip(sample["condition"][k], 0, 1)] if "condition" in sample else []
+    masks = [error_masked(prediction, truth, t) for t in thresholds]
+    return [truth, prediction, *condition, error, *masks]
+
+
+SAMPLE_TILE_INCHES = 1.4
+SAMPLE_DPI = 100
+
+
+def plot_samples(path: pathlib.Path, samples: list[dict], config: Config) -> None:
+    """Per sample, over the steps: the target's ground truth and prediction, the condition
+    sense's input frame (models with a condition), the error map and thresholded masks; every
+    row labelled (`sample_row_names`). Each row is `SAMPLE_TILE_INCHES * SAMPLE_DPI` pixels."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -126,21 +185,15 @@ def plot_samples(path: pathlib.Path, samples: list[dict], thresholds: tuple[int,
 
     steps = samples[0]["prediction"].shape[0]
     columns = np.unique(np.linspace(0, steps - 1, min(steps, 7)).round().astype(int))
-    row_names = ["ground truth", "prediction", "|error| (0-0.5)"] + [
-        f"error > {t}/255" for t in thresholds
-    ]
+    row_names = sample_row_names(config)
     rows = len(row_names) * len(samples)
+    size = SAMPLE_TILE_INCHES
     fig, axes = plt.subplots(
-        rows, len(columns), figsize=(1.4 * len(columns), 1.4 * rows), squeeze=False
+        rows, len(columns), figsize=(size * len(columns), size * rows), squeeze=False
     )
     for s, sample in enumerate(samples):
         for c, k in enumerate(columns):
-            truth = np.clip(sample["truth"][k + 1], 0, 1)
-            prediction = np.clip(sample["prediction"][k], 0, 1)
-            error = np.mean(np.abs(prediction - truth), axis=-1)
-            images = [truth, prediction, error] + [
-                error_masked(prediction, truth, t) for t in thresholds
-            ]
+            images = sample_images(sample, k, config.eval.error_thresholds)
             for r, image in enumerate(images):
                 ax = axes[s * len(row_names) + r, c]
                 if image.ndim == 2:
@@ -157,7 +210,7 @@ def plot_samples(path: pathlib.Path, samples: list[dict], thresholds: tuple[int,
                         label = f"{sample['trial']}@{sample['start']}\n{label}"
                     ax.set_ylabel(label, fontsize=6)
     fig.tight_layout(pad=0.3)
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=SAMPLE_DPI)
     plt.close(fig)
 
 
@@ -168,13 +221,46 @@ def to_uint8(image: np.ndarray, min_height: int = 128) -> np.ndarray:
     return (np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
-def sample_frames(sample: dict) -> list[np.ndarray]:
-    """GIF frames: ground truth | prediction | |error| ×4, side by side, for steps 1..T-1."""
+GIF_HEADER = 14  # pixels of the label strip above the panels of a GIF frame
+
+
+def gif_panel_names(config: Config) -> list[str]:
+    """The labels of the panels of a sample GIF, left to right."""
+    target, condition = config.model.target, config.model.condition
+    names = [f"{target}: truth", f"{target}: prediction", "|error| x4"]
+    return names + ([] if condition == "none" else [f"{condition}: input"])
+
+
+def sample_frames(sample: dict, config: Config) -> list[np.ndarray]:
+    """GIF frames for steps 1..T-1: ground truth | prediction | |error| ×4 | the condition frame
+    fed for that step (models with a condition), enlarged by `to_uint8`, side by side under a
+    `GIF_HEADER`-pixel strip of labels (`gif_panel_names`) and the step."""
+    import cv2
+
+    names = gif_panel_names(config)
     frames = []
     for k, prediction in enumerate(sample["prediction"]):
         truth = sample["truth"][k + 1]
         error = np.clip(np.abs(prediction - truth) * 4, 0, 1)
-        frames.append(to_uint8(np.concatenate([truth, prediction, error], axis=1)))
+        panels = [truth, prediction, error]
+        if "condition" in sample:
+            panels.append(sample["condition"][k])
+        tiles = [to_uint8(panel) for panel in panels]
+        width = tiles[0].shape[1]
+        header = np.zeros((GIF_HEADER, width * len(tiles), 3), np.uint8)
+        for i, name in enumerate(names):
+            label = f"{name} t+{k + 1}" if i == 0 else name
+            cv2.putText(
+                header,
+                label,
+                (i * width + 2, GIF_HEADER - 4),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.3,
+                (255, 255, 255),
+                1,
+                cv2.LINE_AA,
+            )
+        frames.append(np.concatenate([header, np.concatenate(tiles, axis=1)], axis=0))
     return frames
 
 

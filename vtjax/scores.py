@@ -1,5 +1,5 @@
-"""Scores and baselines: MAE, SSIM and PSNR of every predicted step, for the model and the
-baselines it is compared with, averaged over the windows of a split.
+"""Scores and baselines: MAE, moving-region MAE, SSIM and PSNR of every predicted step, for
+the model and the baselines it is compared with, averaged over the windows of a split.
 
 Two baselines are scored on the same windows as the model:
 
@@ -27,7 +27,7 @@ from vtjax.config import Config
 from vtjax.progress import Progress
 
 METHODS = ("model", "copy_last_frame", "shuffled_action")
-SCORES = ("mae", "ssim", "psnr")
+SCORES = ("mae", "mae_moving", "ssim", "psnr")
 REGION_COLUMNS = ("mae_inside", "mae_outside", "ssim_inside", "ssim_outside")
 MODEL_KEYS = ("vision", "tactile", "action", "vision_input", "occlusion_mask")
 
@@ -35,7 +35,8 @@ DEFINITIONS = {
     **metrics.DEFINITIONS,
     "step": "step k scores predicted frame k of a window (k = 1..T-1); frame 0 and frames "
     "< context_frames are ground-truth inputs",
-    "per_step": "mean over all windows of the split of the per-frame score at that step",
+    "per_step": "mean over all windows of the split of the per-frame score at that step (for "
+    "mae_moving, over the windows with a moving pixel)",
     "mean": "mean of the per-step values (every step weighs the same)",
     "copy_last_frame": "x_hat_k = the last ground-truth input frame x_{min(k-1, c-1)} for c "
     "context frames (x_0 when c = 1), as the model sees it (occluded when the inputs are)",
@@ -73,6 +74,23 @@ def frame_scores(prediction: jax.Array, target: jax.Array) -> dict[str, jax.Arra
     }
 
 
+def moving_scores(prediction: jax.Array, frames: jax.Array) -> dict[str, jax.Array]:
+    """Moving-region MAE of every predicted frame (`metrics.moving_mask`, one mask per window
+    from its ground truth `frames` `[B, T, H, W, C]`; predictions `[B, T-1, H, W, C]`).
+
+    Returns `{"mae_moving": [B, T-1], "mae_moving_n": [B, T-1]}`; `_n` is 1 where the window has
+    a moving pixel, so windows without one are left out of the means.
+    """
+    moving = metrics.moving_mask(frames)  # [B, 1, H, W, 1]
+    has_moving = jnp.any(moving > 0, axis=(-4, -3, -2, -1))  # [B]
+    return {
+        "mae_moving": metrics.masked_mae(prediction, frames[:, 1:], moving),
+        "mae_moving_n": jnp.broadcast_to(has_moving[:, None], prediction.shape[:2]).astype(
+            jnp.float32
+        ),
+    }
+
+
 def region_scores(prediction, target, mask) -> dict[str, jax.Array]:
     """Scores inside and outside a region, `mask` `[B, S, H, W, 1]` (1 inside).
 
@@ -103,11 +121,14 @@ def region_scores(prediction, target, mask) -> dict[str, jax.Array]:
 def batch_scores(
     params, batch: dict, key, *, config: Config, context_frames: int, methods: tuple[str, ...]
 ):
-    """Scores of `methods` on one batch: `({method: {score: [B, T-1]}}, model predictions)`.
+    """Scores of `methods` on one batch: `({method: {score: [B, T-1]}}, model predictions)`,
+    with `<score>_n` weights where a region may be empty (`moving_scores`, `region_scores`).
 
-    With an "occlusion_mask" in the batch (and vision as the target), also inside/outside scores.
+    The moving mask comes from the clean target frames, also under occlusion. With an
+    "occlusion_mask" in the batch (and vision as the target), also inside/outside scores.
     """
-    truth = batch[config.model.target][:, 1:]
+    frames = batch[config.model.target]
+    truth = frames[:, 1:]
     seen, _ = rollout.model_inputs(config, batch)  # the target frames as the model sees them
     predictions = model.rollout(params, config, batch, context_frames=context_frames)
     candidates = {"model": lambda: predictions}
@@ -122,7 +143,7 @@ def batch_scores(
     scores = {}
     for method in methods:
         prediction = candidates[method]()
-        scores[method] = frame_scores(prediction, truth)
+        scores[method] = {**frame_scores(prediction, truth), **moving_scores(prediction, frames)}
         if regions:
             scores[method].update(region_scores(prediction, truth, batch["occlusion_mask"][:, 1:]))
     return scores, predictions
@@ -226,7 +247,8 @@ def score_split(
     Returns (`{method: {score: [per step], score_mean: float}}`, number of windows, shown
     samples). `shown` are window indices in iteration order; each shown sample is a dict with
     "trial" (a name from `trial_names`), "start", "truth" `[T, H, W, C]` and "prediction"
-    `[T-1, H, W, C]` (numpy).
+    `[T-1, H, W, C]` (numpy), and for a model with a condition sense "condition" `[T, H, W, C]`:
+    its frames as the model received them (occluded vision where the inputs are).
 
     On a `mesh` (`params` replicated on it) every process iterates the same whole batches:
     each is padded to a size that splits over the devices (`distributed.padded_size`; the
@@ -262,16 +284,18 @@ def score_split(
         picked = [i for i in range(n) if windows + i in shown]
         if picked:
             predictions = distributed.gather(predictions)  # [B, T-1, H, W, C] on every process
+            _, condition = rollout.model_inputs(config, raw)
             for i in picked:
                 trial = int(raw["trial"][i])
-                samples.append(
-                    {
-                        "trial": trial_names[trial] if trial_names else str(trial),
-                        "start": int(raw["start"][i]),
-                        "truth": np.asarray(raw[config.model.target][i]),
-                        "prediction": predictions[i],
-                    }
-                )
+                sample = {
+                    "trial": trial_names[trial] if trial_names else str(trial),
+                    "start": int(raw["start"][i]),
+                    "truth": np.asarray(raw[config.model.target][i]),
+                    "prediction": predictions[i],
+                }
+                if condition is not None:
+                    sample["condition"] = np.asarray(condition[i])
+                samples.append(sample)
         windows += n
         if progress:
             progress.update(index + 1, force=index + 1 == total, windows=windows)

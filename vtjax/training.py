@@ -6,8 +6,9 @@ The run directory and its policy (new, resumed, refused, `--overwrite`), the dat
 the lock belong to `vtjax.run`. Metrics rows in `DIR/metrics.jsonl`: `{"split": "train",
 "step", "loss", "grad_norm", "steps_per_s", "examples_per_s", "devices", "processes",
 "time_s"}` every `train.log_every` steps (`examples_per_s` counts windows of the global batch;
-`devices` and `processes` are the mesh's) and `{"split": "val", "step", "mae", "ssim", "psnr",
-"copy_last_frame_mae", "windows", "best"}` after each validation.
+`devices` and `processes` are the mesh's) and `{"split": "val", "step", "mae", "mae_moving",
+"ssim", "psnr", "copy_last_frame_mae", "copy_last_frame_mae_moving", "windows", "best"}` after
+each validation (`mae_moving` null when no validation window moves).
 
 The run is data-parallel over the mesh of `vtjax.run.open_run` (docs/scaling.md): the state is
 replicated on it, each step places this process's rows of the global batch, and validation
@@ -261,5 +262,6 @@ def _validate(params, config: Config, iterator, mesh: Mesh) -> dict:
     )
     row = {name: results["model"][f"{name}_mean"] for name in scores.SCORES}
     row["copy_last_frame_mae"] = results["copy_last_frame"]["mae_mean"]
+    row["copy_last_frame_mae_moving"] = results["copy_last_frame"]["mae_moving_mean"]
     row["windows"] = windows
     return row
