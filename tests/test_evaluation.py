@@ -87,9 +87,9 @@ def test_the_printed_table_compares_model_and_copy_last_frame(trained, capsys):
         assert method in printed
     header = next(line for line in printed.splitlines() if "PSNR" in line)
     assert header.split() == ["MAE", "moving", "MAE", "SSIM", "PSNR"]
-    (verdict,) = [line for line in printed.splitlines() if line.startswith("model ")]
-    assert " copy_last_frame on moving-region MAE: " in verdict
-    assert "copy_last_frame on whole-frame MAE" in printed
+    whole, moving = [line for line in printed.splitlines() if line.startswith("model ")]
+    assert " copy_last_frame on whole-frame MAE: " in whole
+    assert " copy_last_frame on moving-region MAE: " in moving
     table = printed[printed.index("attribution, test split") :].splitlines()
     assert "| MAE | minus model (95 % CI) | moving MAE | minus model (95 % CI) |" in table[1]
     rows = {line.split(" | ")[0].strip("| "): line for line in table[3:] if line.startswith("|")}

@@ -30,25 +30,26 @@ def report(model: dict, copy: dict) -> dict:
     return {"model": model, "copy_last_frame": copy}
 
 
-def test_verdict_judges_the_moving_region_then_names_the_whole_frame():
-    line = reports.verdict(
+def test_verdict_ends_on_the_moving_region_after_the_whole_frame():
+    lines = reports.verdict(
         report(
             {"mae_mean": 0.005912, "mae_moving_mean": 0.0299},
             {"mae_mean": 0.005939, "mae_moving_mean": 0.0565},
         )
     )
-    assert line == (
-        "model beats copy_last_frame on moving-region MAE: 0.0299 vs 0.0565 (-47.1%); "
-        "ties copy_last_frame on whole-frame MAE: 0.0059 vs 0.0059 (-0.5%)"
-    )
+    assert lines.splitlines() == [
+        "model ties copy_last_frame on whole-frame MAE: 0.0059 vs 0.0059 (-0.5%)",
+        "model beats copy_last_frame on moving-region MAE: 0.0299 vs 0.0565 (-47.1%)",
+    ]
     worse = reports.verdict(
         report(
             {"mae_mean": 0.0070, "mae_moving_mean": 0.0600},
             {"mae_mean": 0.0059, "mae_moving_mean": 0.0500},
         )
     )
-    assert worse.startswith("model trails copy_last_frame on moving-region MAE: 0.0600 vs 0.0500")
-    assert "(+20.0%)" in worse
+    assert worse.splitlines()[-1] == (
+        "model trails copy_last_frame on moving-region MAE: 0.0600 vs 0.0500 (+20.0%)"
+    )
     still = reports.verdict(
         report(
             {"mae_mean": 0.0050, "mae_moving_mean": None},

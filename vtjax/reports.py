@@ -65,18 +65,19 @@ def _relation(report: dict, name: str) -> str:
     baseline = report["copy_last_frame"][f"{name}_mean"]
     change = f" ({100 * (value - baseline) / baseline:+.1f}%)" if baseline else ""
     return (
-        f"{comparison(value, baseline)} copy_last_frame on {LABELS[name]}: "
+        f"model {comparison(value, baseline)} copy_last_frame on {LABELS[name]}: "
         f"{value:.{DIGITS}f} vs {baseline:.{DIGITS}f}{change}"
     )
 
 
 def verdict(report: dict) -> str:
-    """The closing line: the model against copy-last-frame on the moving-region MAE, the metric
-    that the inputs under test can move (docs/experiments.md), then on the whole-frame MAE.
-    Without a moving pixel in the split, the whole-frame MAE alone, saying so."""
+    """The closing lines: the model against copy-last-frame on the whole-frame MAE, then, last,
+    on the moving-region MAE, the metric that the inputs under test can move
+    (docs/experiments.md). Without a moving pixel in the split, the whole-frame line alone,
+    saying so."""
     if report["model"]["mae_moving_mean"] is None:
-        return f"model {_relation(report, 'mae')} (no moving pixel in this split)"
-    return f"model {_relation(report, 'mae_moving')}; {_relation(report, 'mae')}"
+        return f"{_relation(report, 'mae')} (no moving pixel in this split)"
+    return f"{_relation(report, 'mae')}\n{_relation(report, 'mae_moving')}"
 
 
 def format_table(report: dict) -> str:
