@@ -87,7 +87,7 @@ def test_the_printed_table_compares_model_and_copy_last_frame(trained, capsys):
         assert method in printed
     header = next(line for line in printed.splitlines() if "PSNR" in line)
     assert header.split() == ["MAE", "moving", "MAE", "SSIM", "PSNR"]
-    whole, moving = [line for line in printed.splitlines() if line.startswith("model ")]
+    whole, moving = [line for line in printed.splitlines() if " copy_last_frame on " in line]
     assert " copy_last_frame on whole-frame MAE: " in whole
     assert " copy_last_frame on moving-region MAE: " in moving
     table = printed[printed.index("attribution, test split") :].splitlines()
@@ -213,7 +213,7 @@ def test_samples_show_the_tactile_input_beside_the_vision_rows(evaluated, run_me
     )
     dataset = data.load_dataset(run_meta["data_root"], 32)
     gif = sorted(out.glob("sample0_*.gif"))[0]
-    _, trial, start = gif.stem.split("_", 2)
+    trial, start = gif.stem.split("_", 1)[1].rsplit("_", 1)  # sample0_<trial>_<start>
     tactile = dataset.trials[trial].tactile[int(start) :].astype(np.int16)
     tile = 128  # 32-pixel frames enlarged 4 times
     with Image.open(gif) as frames:
