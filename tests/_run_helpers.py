@@ -43,6 +43,7 @@ def overrides(synthetic_dir: pathlib.Path, **extra) -> list[str]:
         "train.checkpoint_every": 3,
         "eval.batch_size": 4,
         "eval.num_samples": 2,
+        "train.tensorboard": False,  # tensorboardX imports PyTorch: seconds per process
     }
     return set_args(values, **extra)
 

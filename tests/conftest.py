@@ -74,13 +74,19 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
     """One tiny run trained by train.py (4 steps, validation and checkpoints every 2, then the
-    final test evaluation): the evaluation and explanation tests share it, and its compiled
-    programs. Tests that write into a run copy it first."""
+    final test evaluation; TensorBoard events on): the evaluation, explanation and TensorBoard
+    tests share it, and its compiled programs. Tests that write into a run copy it first."""
     from _run_helpers import ROOT, load_cli, overrides
 
     synthetic = tmp_path_factory.getbasetemp() / "synthetic"
     run = tmp_path_factory.mktemp("tiny-run") / "run"
-    settings = overrides(synthetic, train__steps=4, train__eval_every=2, train__checkpoint_every=2)
+    settings = overrides(
+        synthetic,
+        train__steps=4,
+        train__eval_every=2,
+        train__checkpoint_every=2,
+        train__tensorboard=True,
+    )
     args = ["--config", str(ROOT / "configs" / "quickstart"), "--workdir", str(run)]
     assert load_cli("train").main([*args, "--set", *settings]) == 0
     return run

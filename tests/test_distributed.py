@@ -64,6 +64,7 @@ def overrides(dataset: pathlib.Path, **extra) -> list[str]:
         "train.checkpoint_every": 2,
         "eval.batch_size": 3,
         "eval.num_samples": 1,
+        "train.tensorboard": False,
     }
     return set_args(values, **extra)
 

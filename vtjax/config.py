@@ -101,7 +101,8 @@ class TrainConfig:
     """Optimisation, teacher forcing (docs/model.md), logging and checkpoint cadence.
 
     `batch_size` is the global batch over all devices; `devices` = 0 trains on every device of
-    the run, N on the first N.
+    the run, N on the first N. `tensorboard` writes TensorBoard event files beside
+    metrics.jsonl (`vtjax.tensorboard`): true, false, or "auto" (when tensorboardX is installed).
     """
 
     steps: int = _marked(2000, BOOKKEEPING)
@@ -118,6 +119,7 @@ class TrainConfig:
     checkpoint_every: int = _marked(500, BOOKKEEPING)
     max_to_keep: int = _marked(2, BOOKKEEPING)
     devices: int = _marked(0, PLACEMENT)
+    tensorboard: bool | str = _marked("auto", BOOKKEEPING)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -277,6 +279,10 @@ def validate(config: Config) -> None:
     for field in ("log_every", "eval_every", "checkpoint_every", "eval_batches", "max_to_keep"):
         _fail(getattr(t, field) >= 1, f"train.{field} must be >= 1")
     _fail(t.devices >= 0, "train.devices must be >= 0 (0 uses every device of the run)")
+    _fail(
+        isinstance(t.tensorboard, bool) or t.tensorboard == "auto",
+        f'train.tensorboard={t.tensorboard!r}: choose true, false or "auto"',
+    )
     _fail(e.split in ("train", "val", "test"), f"eval.split={e.split!r}: choose train, val or test")
     _fail(
         1 <= e.context_frames <= d.seq_len - 1,
@@ -322,8 +328,14 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
         if not isinstance(value, str):
             raise ConfigError(f"{where}: expected a string, got {value!r}")
         return value
-    if isinstance(tp, types.UnionType):
-        raise TypeError(f"unsupported config field type {tp}")
+    if isinstance(tp, types.UnionType):  # the first member type that takes the value
+        for member in typing.get_args(tp):
+            try:
+                return _coerce(value, member, where)
+            except ConfigError:
+                continue
+        names = " or ".join(_type_name(m) for m in typing.get_args(tp))
+        raise ConfigError(f"{where}: expected {names}, got {value!r}")
     raise TypeError(f"unsupported config field type {_type_name(tp)}")
 
 

@@ -7,8 +7,10 @@ windows, and the per-step values are averaged again for the means; the baselines
 
 `evaluate()` restores the best checkpoint of a run and writes `DIR/eval/` (or
 `DIR/eval-<split>[-occluded]/`): metrics.json, per_step.csv, per_step.png, samples.png and one
-GIF per shown sample (`vtjax.reports`). On a device mesh (`vtjax.distributed`) every process
-of the run scores the windows together and process 0 alone writes and prints the report.
+GIF per shown sample (`vtjax.reports`), and TensorBoard events of the scores and samples under
+`DIR/tensorboard/` when `train.tensorboard` asks for them (`vtjax.tensorboard`). On a device
+mesh (`vtjax.distributed`) every process of the run scores the windows together and process 0
+alone writes and prints the report.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import numpy as np
 from jax.sharding import Mesh
 
 from vtjax import config as config_lib
-from vtjax import data, distributed, reports, scores
+from vtjax import data, distributed, reports, scores, tensorboard
 from vtjax import run as run_lib
 from vtjax.config import Config
 
@@ -142,6 +144,9 @@ def evaluate(
     def write() -> None:
         try:
             reports.write_report(destination, report, samples, config)
+            tensorboard.write_evaluation(
+                pathlib.Path(workdir), config, report, samples, destination.name
+            )
         except OSError as err:
             raise run_lib.write_error(
                 destination, err, "Free space or pass another --out."

@@ -41,7 +41,7 @@ import time
 import jax
 from jax.sharding import Mesh
 
-from vtjax import distributed, scores, train_step
+from vtjax import distributed, scores, tensorboard, train_step
 from vtjax import run as run_lib
 from vtjax import state as state_lib
 from vtjax.config import Config
@@ -203,6 +203,8 @@ def _loop(run: run_lib.Run) -> TrainResult:
                 progress.update(done, loss=loss)
         pending.clear()
 
+    events = tensorboard.open_training_log(config, run.workdir, restored.step if restored else 0)
+    log = tensorboard.Mirrored(log, events)  # the metrics rows, also as TensorBoard events
     with StopFlag() as stop:
         try:
             position = iterator.get_state()
@@ -239,6 +241,8 @@ def _loop(run: run_lib.Run) -> TrainResult:
         finally:
             if progress:
                 progress.close()
+            if events:
+                events.close()
     if status == "interrupted" and main:
         print(
             f"interrupted at step {step}; checkpoint saved. Run the same command again to resume.",
