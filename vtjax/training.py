@@ -6,8 +6,9 @@ The run directory and its policy (new, resumed, refused, `--overwrite`), the dat
 the lock belong to `vtjax.run`. Metrics rows in `DIR/metrics.jsonl`: `{"split": "train",
 "step", "loss", "grad_norm", "steps_per_s", "examples_per_s", "devices", "processes",
 "time_s"}` every `train.log_every` steps (`examples_per_s` counts windows of the global batch;
-`devices` and `processes` are the mesh's) and `{"split": "val", "step", "mae", "ssim", "psnr",
-"copy_last_frame_mae", "windows", "best"}` after each validation.
+`devices` and `processes` are the mesh's) and `{"split": "val", "step", "mae", "mae_moving",
+"ssim", "psnr", "copy_last_frame_mae", "copy_last_frame_mae_moving", "windows", "best"}` after
+each validation (`mae_moving` null when no validation window moves).
 
 The run is data-parallel over the mesh of `vtjax.run.open_run` (docs/scaling.md): the state is
 replicated on it, each step places this process's rows of the global batch, and validation
@@ -40,7 +41,7 @@ import time
 import jax
 from jax.sharding import Mesh
 
-from vtjax import distributed, scores, train_step
+from vtjax import distributed, scores, tensorboard, train_step
 from vtjax import run as run_lib
 from vtjax import state as state_lib
 from vtjax.config import Config
@@ -202,6 +203,8 @@ def _loop(run: run_lib.Run) -> TrainResult:
                 progress.update(done, loss=loss)
         pending.clear()
 
+    events = tensorboard.open_training_log(config, run.workdir, restored.step if restored else 0)
+    log = tensorboard.Mirrored(log, events)  # the metrics rows, also as TensorBoard events
     with StopFlag() as stop:
         try:
             position = iterator.get_state()
@@ -238,6 +241,8 @@ def _loop(run: run_lib.Run) -> TrainResult:
         finally:
             if progress:
                 progress.close()
+            if events:
+                events.close()
     if status == "interrupted" and main:
         print(
             f"interrupted at step {step}; checkpoint saved. Run the same command again to resume.",
@@ -261,5 +266,6 @@ def _validate(params, config: Config, iterator, mesh: Mesh) -> dict:
     )
     row = {name: results["model"][f"{name}_mean"] for name in scores.SCORES}
     row["copy_last_frame_mae"] = results["copy_last_frame"]["mae_mean"]
+    row["copy_last_frame_mae_moving"] = results["copy_last_frame"]["mae_moving_mean"]
     row["windows"] = windows
     return row
