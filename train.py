@@ -6,7 +6,8 @@ automatically when the run directory holds a checkpoint.
 
 The final evaluation prints the table and writes WORKDIR/eval/ as `evaluate.py --workdir
 WORKDIR` does (`--no-eval` skips it). Exit status: 0 done, 1 non-finite loss, 2 bad config, run
-directory, data or disk, 130 interrupted (saved).
+directory, data or disk, 128 + the signal when stopped by one after saving a checkpoint: 130
+Ctrl-C (SIGINT), 143 SIGTERM (a preemption notice; docs/scaling.md).
 
 Training is data-parallel over every local device (`--set train.devices=N` for fewer). A
 multi-host run starts this command once per host with `--coordinator HOST:PORT
@@ -63,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         mesh = distributed.make_mesh(config.train.devices)
         result = training.train(config, args.workdir, overwrite=args.overwrite, mesh=mesh)
         if result.status == "interrupted":
-            return 130
+            return 128 + result.signal
         best = "n/a" if result.best_val_mae is None else f"{result.best_val_mae:.4f}"
         if distributed.is_main_process():
             print(f"trained to step {result.step}; best validation MAE {best}")

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from _run_helpers import ROOT, load_cli, overrides, rows, tiny_config
 
-from vtjax import data
+from vtjax import data, lock
 from vtjax import run as run_lib
 
 CONFIG = str(ROOT / "configs" / "quickstart")
@@ -103,6 +103,54 @@ def test_a_second_train_is_refused_and_a_kill_9_before_the_first_save_leaves_no_
     assert steps_of(run) == [1, 2, 3]
     orphaned = (run / "metrics.orphaned.jsonl").read_text().splitlines()
     assert [json.loads(line)["step"] for line in orphaned] == killed_rows
+
+
+def test_sigterm_saves_the_step_and_the_rerun_continues_like_an_uninterrupted_run(
+    tmp_path, synthetic, capsys
+):
+    """Guards preemption: SLURM and Kubernetes send SIGTERM before they kill a job, and it
+    used to kill the run without a save, losing every step since the last checkpoint. Now
+    train.py finishes the step, saves it, logs its row, releases the lock and exits 143; the
+    rerun then logs the losses of a run never stopped, bit for bit."""
+    run = tmp_path / "run"
+    once = dict(train__eval_every=500, train__checkpoint_every=500)  # nothing saved on the way
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            str(ROOT / "train.py"),
+            *train_args(run, synthetic, train__steps=500, **once),
+            "--no-eval",
+        ],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 300
+        while not ((run / "metrics.jsonl").is_file() and len(steps_of(run)) >= 2):
+            assert process.poll() is None, process.stderr.read()
+            assert time.monotonic() < deadline, "the run logged nothing"
+            time.sleep(0.2)
+        process.send_signal(signal.SIGTERM)
+        _, err = process.communicate(timeout=300)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 128 + signal.SIGTERM, err
+    assert "Traceback" not in err and "SIGTERM" in err
+    stopped = steps_of(run)[-1]
+    assert 2 <= stopped < 500 and steps_of(run) == list(range(1, stopped + 1))
+    assert sorted(p.name for p in (run / "checkpoints" / "latest").iterdir()) == [str(stopped)]
+    assert not (run / lock.LOCK_FILE).exists()
+    end = stopped + 2
+    assert train(run, synthetic, "--no-eval", train__steps=end, **once) == 0
+    assert f"from step {stopped}" in error_of(capsys)
+    reference = tmp_path / "reference"
+    assert train(reference, synthetic, "--no-eval", train__steps=end, **once) == 0
+    losses = [[(r["step"], r["loss"]) for r in rows(folder)] for folder in (run, reference)]
+    assert losses[0] == losses[1]  # exact float equality
 
 
 def test_a_failed_first_attempt_without_a_checkpoint_does_not_block_a_changed_rerun(

@@ -223,13 +223,13 @@ def from_main(make: Callable[[], Any], shapes: Callable[[], Any]) -> Any:
     return multihost_utils.broadcast_one_to_all(tree)
 
 
-def any_process(flag: bool) -> bool:
-    """Whether `flag` is true on any process of the run (every process must call it)."""
+def largest(value: int) -> int:
+    """The largest of `value` over the processes of the run (every process must call it)."""
     if jax.process_count() == 1:
-        return flag
+        return value
     from jax.experimental import multihost_utils
 
-    return bool(np.any(multihost_utils.process_allgather(np.bool_(flag))))
+    return int(np.max(multihost_utils.process_allgather(np.int32(value))))
 
 
 def make_mesh(devices: int = 0) -> Mesh:

@@ -22,8 +22,12 @@ CPU). A damaged checkpoint is skipped for the one before it (`vtjax.checkpoint`)
 
 A non-finite loss or parameter stops the run with `NonFiniteLoss` naming the step and the
 checkpoint a rerun resumes from; no checkpoint is written after it. A checkpoint or metrics
-write that fails (full disk, permissions) stops the run at once. Ctrl-C (SIGINT) finishes the
-current step, saves a checkpoint and returns; a second Ctrl-C aborts at once.
+write that fails (full disk, permissions) stops the run at once. Ctrl-C (SIGINT) or SIGTERM
+(what SLURM and Kubernetes send a preempted job before killing it) finishes the current step,
+saves a checkpoint, writes the step's metrics and returns "interrupted" with the signal, for
+train.py's exit status 128 + signal (130, 143); a second signal aborts at once. The processes
+of a multi-host run agree on the stop at the next logged step (`train.log_every`), so all of
+them save the same step even when only one was signalled.
 """
 
 from __future__ import annotations
@@ -79,40 +83,56 @@ def restore_point(saved: tuple[int, str] | None, restored) -> str:
 
 @dataclasses.dataclass
 class TrainResult:
-    """What `train` ends with. `status` is "done" or "interrupted"."""
+    """What `train` ends with. `status` is "done" or "interrupted"; `signal` is the signal
+    that interrupted it (SIGINT or SIGTERM), None when done."""
 
     status: str
     step: int
     state: state_lib.TrainState
     workdir: pathlib.Path
     best_val_mae: float | None
+    signal: signal.Signals | None = None
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 class StopFlag:
-    """Turns the first SIGINT into a request to stop after the current step (main thread only);
-    a second SIGINT raises KeyboardInterrupt as usual."""
+    """Turns the first of the `STOP_SIGNALS` into a request to stop after the current step
+    (main thread only); `signal` is the one received. A second one of either raises
+    KeyboardInterrupt, which aborts at once."""
 
     def __init__(self):
-        self.requested = False
-        self._previous = None
+        self.signal: signal.Signals | None = None
+        self._previous: dict[signal.Signals, object] = {}
+
+    @property
+    def requested(self) -> bool:
+        return self.signal is not None
 
     def __enter__(self) -> StopFlag:
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+            for signum in STOP_SIGNALS:
+                self._previous[signum] = signal.signal(signum, self._handle)
         return self
 
     def _handle(self, signum, frame) -> None:
         if self.requested:
             raise KeyboardInterrupt
-        self.requested = True
+        self.signal = signal.Signals(signum)
+        name = signal_name(self.signal)
         print(
-            "\nCtrl-C: stopping after this step and saving (Ctrl-C again to abort)",
+            f"\n{name}: stopping after this step and saving ({name} again to abort)",
             file=sys.stderr,
         )
 
     def __exit__(self, *exc) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for signum, previous in self._previous.items():
+            signal.signal(signum, previous)
+
+
+def signal_name(signum: signal.Signals) -> str:
+    return "Ctrl-C" if signum == signal.SIGINT else signum.name
 
 
 def _every(step: int, interval: int, last: int) -> bool:
@@ -158,13 +178,16 @@ def _loop(run: run_lib.Run) -> TrainResult:
             checkpoints.save(kind, step, state, meta)
         saved = (step, checkpoints.path("latest", step))
 
-    def stopping(stop: StopFlag, step: int) -> bool:
-        """Whether to stop before the next step. The processes of a multi-host run must stop
-        at the same step, so they agree on Ctrl-C at logged steps only: agreeing is a
-        collective, which waits for the step in flight instead of queueing the next one."""
+    def stop_signal(stop: StopFlag, step: int) -> int:
+        """The signal that stops the run before the next step, 0 for none. The processes of a
+        multi-host run must stop at the same step, so they agree on a stop at logged steps
+        only (agreeing is a collective, which waits for the step in flight instead of queueing
+        the next one), with the same signal everywhere."""
         if counts["processes"] == 1:
-            return stop.requested
-        return _every(step, t.log_every, t.steps) and distributed.any_process(stop.requested)
+            return stop.signal or 0
+        if not _every(step, t.log_every, t.steps):
+            return 0
+        return distributed.largest(stop.signal or 0)
 
     step_fn = train_step.make_train_step(config, mesh)
     step = int(state.step)
@@ -202,11 +225,12 @@ def _loop(run: run_lib.Run) -> TrainResult:
                 progress.update(done, loss=loss)
         pending.clear()
 
+    stopped_by = 0
     with StopFlag() as stop:
         try:
             position = iterator.get_state()
             batches = iterator.batches()
-            while step < t.steps and not stopping(stop, step):
+            while step < t.steps and not (stopped_by := stop_signal(stop, step)):
                 batch = train_step.place_batch(train_step.train_batch(config, next(batches)), mesh)
                 state, out = step_fn(state, batch)
                 step += 1
@@ -238,12 +262,16 @@ def _loop(run: run_lib.Run) -> TrainResult:
         finally:
             if progress:
                 progress.close()
-    if status == "interrupted" and main:
+    if status == "done":
+        return TrainResult(status, step, state, run.workdir, best)
+    stopped_by = signal.Signals(stopped_by)
+    if main:
         print(
-            f"interrupted at step {step}; checkpoint saved. Run the same command again to resume.",
+            f"{signal_name(stopped_by)}: interrupted at step {step}; checkpoint saved. Run the "
+            "same command again to resume.",
             file=sys.stderr,
         )
-    return TrainResult(status, step, state, run.workdir, best)
+    return TrainResult(status, step, state, run.workdir, best, stopped_by)
 
 
 def _validate(params, config: Config, iterator, mesh: Mesh) -> dict:
