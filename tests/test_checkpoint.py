@@ -17,10 +17,6 @@ import pytest
 from vtjax import checkpoint
 from vtjax.checkpoint import CheckpointError, Checkpoints
 
-# A failed Orbax read abandons its other reads' coroutines; Python reports them when they are
-# collected, which pytest turns into warnings. They are Orbax's, and harmless.
-pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
-
 
 def train_state(step: int) -> dict:
     """A train-state-like pytree: parameters (one leaf large enough that Orbax stores its bytes
@@ -329,3 +325,38 @@ def test_a_refused_write_stops_the_save_and_leaves_the_last_checkpoint(tmp_path)
     with Checkpoints(tmp_path / "run") as checkpoints:
         restored = checkpoints.restore_intact({"w": jnp.zeros(4)})
     assert restored.step == 1
+
+
+FALLBACK = """
+import sys, time
+import jax.numpy as jnp
+from vtjax.checkpoint import Checkpoints
+
+state = {f"w{i}": jnp.full((64, 64), float(i)) for i in range(48)}
+with Checkpoints(sys.argv[1]) as checkpoints:
+    checkpoints.save("latest", 1, state, {"step": 1})
+    checkpoints.save("latest", 2, state, {"step": 2})
+(checkpoints.path("latest", 2) / "state" / "manifest.ocdbt").unlink()
+for attempt in range(8):
+    with Checkpoints(sys.argv[1]) as checkpoints:
+        print(checkpoints.restore_intact(state).step)
+time.sleep(1)  # what TensorStore still had running calls back by then
+"""
+
+
+def test_a_handled_fallback_prints_no_traceback(tmp_path):
+    """Guards the message of a fallback: with a step's manifest gone, every array read of it
+    fails and Orbax closed its event loop at the first failure; the other reads then called
+    back into the closed loop, and Python printed "RuntimeError: Event loop is closed"
+    tracebacks after the step had been skipped correctly (on most runs of this child; the
+    reads race). `vtjax.checkpoint` now lets them finish before the loop closes."""
+    result = subprocess.run(
+        [sys.executable, "-c", FALLBACK, str(tmp_path / "run")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.split() == ["1"] * 8
+    assert result.stderr.count("skipping") == 8
+    assert "Traceback" not in result.stderr and "Event loop is closed" not in result.stderr

@@ -33,6 +33,7 @@ abandoned future of the run, which resume skipped) are moved to `superseded/`, n
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import dataclasses
 import errno
@@ -147,16 +148,42 @@ def _write_fix(error: BaseException, workdir: pathlib.Path) -> str:
     return f"check that {workdir} is on a writable disk with free space (or use another --workdir)"
 
 
+class _DrainingLoop(asyncio.SelectorEventLoop):
+    """An event loop that lets its pending tasks finish before it closes.
+
+    Orbax runs each read or write in a fresh event loop, gathers the per-array operations and
+    closes the loop as soon as one of them fails, with the others still in TensorStore. Each
+    of those later calls back into the closed loop, and Python prints "RuntimeError: Event
+    loop is closed" with a traceback, well after the failure was handled (a damaged step
+    skipped for the one before). Waiting here for them (failures included) costs no more than
+    what TensorStore does anyway; cancelling them would not help, since TensorStore calls back
+    regardless."""
+
+    def close(self) -> None:
+        pending = [task for task in asyncio.all_tasks(self) if not task.done()]
+        if pending and not self.is_running() and not self.is_closed():
+            self.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
+        super().close()
+
+
+class _DrainingPolicy(asyncio.DefaultEventLoopPolicy):
+    def new_event_loop(self) -> asyncio.AbstractEventLoop:
+        return _DrainingLoop()
+
+
 @contextlib.contextmanager
-def _quiet_orbax():
-    """Orbax logs every failed read or write as a page of traceback from its worker threads;
-    the one-line reason travels in the CheckpointError instead."""
+def _orbax_call():
+    """Around every Orbax read or write: Orbax logs every failed one as a page of traceback
+    from its worker threads (the one-line reason travels in the CheckpointError instead), and
+    the event loops it makes are `_DrainingLoop`s, so a failure leaves nothing running."""
     logger = logging.getLogger("absl")
-    level = logger.level
+    level, policy = logger.level, asyncio.get_event_loop_policy()
     logger.setLevel(logging.CRITICAL)
+    asyncio.set_event_loop_policy(_DrainingPolicy())
     try:
         yield
     finally:
+        asyncio.set_event_loop_policy(policy)
         logger.setLevel(level)
 
 
@@ -200,7 +227,7 @@ class Checkpoints:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 self._set_aside(kind, step)
             _barrier(f"vtjax-checkpoint-prepare-{kind}-{step}")
-            with _quiet_orbax():
+            with _orbax_call():
                 self._checkpointer.save(
                     path,
                     args=ocp.args.Composite(
@@ -254,7 +281,7 @@ class Checkpoints:
         unreadable."""
         path = self._existing(kind, step)
         try:
-            with _quiet_orbax():
+            with _orbax_call():
                 restored = self._checkpointer.restore(
                     path, args=ocp.args.Composite(meta=ocp.args.JsonRestore())
                 )
@@ -310,7 +337,7 @@ class Checkpoints:
         if not any(path.iterdir()):
             raise CheckpointError("the step folder is empty")
         abstract = jax.tree.map(_restore_target, like)
-        with _quiet_orbax():
+        with _orbax_call():
             restored = self._checkpointer.restore(
                 path,
                 args=ocp.args.Composite(
