@@ -3,9 +3,12 @@ region and per-trial scores against independent computations, and prediction wit
 frames."""
 
 import csv
+import errno
 import json
+import os
 import pathlib
 import shutil
+import subprocess
 
 import jax
 import jax.numpy as jnp
@@ -306,3 +309,45 @@ def test_predict_reads_no_future_frame(trained, run_meta, tmp_path):
     with Image.open(tmp_path / "clean" / "prediction.gif") as gif:
         assert gif.n_frames == len(frames) - 1
     assert np.all(np.isfinite(noisy)) and noisy.min() >= 0 and noisy.max() <= 1
+
+
+@pytest.fixture
+def small_disk(tmp_path, monkeypatch):
+    """A folder whose file system fills up: an 8 KiB tmpfs mounted on it (as root), or, where
+    mounting is refused, `Path.write_text` into it made to write half its text and then fail
+    with ENOSPC, which is what a full disk did to metrics.json."""
+    folder = tmp_path / "small"
+    folder.mkdir()
+    mount = ["mount", "-t", "tmpfs", "-o", "size=8k", "tmpfs", str(folder)]
+    mounted = shutil.which("mount") and subprocess.run(mount, capture_output=True).returncode == 0
+    if not mounted:
+        write_text = pathlib.Path.write_text
+
+        def full(self, text, *args, **kwargs):
+            if folder not in self.parents:
+                return write_text(self, text, *args, **kwargs)
+            write_text(self, text[: len(text) // 2], *args, **kwargs)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self))
+
+        monkeypatch.setattr(pathlib.Path, "write_text", full)
+    yield folder
+    if mounted:
+        subprocess.run(["umount", str(folder)], check=True)
+
+
+def test_a_full_disk_leaves_the_previous_report_whole(trained, small_disk, capsys):
+    """Guards the evaluation's files on a full disk: it exited 2 with a clear message but left
+    what it had written in place of the previous files, the last of them truncated (on the
+    8 KiB tmpfs: a new metrics.json, per_step.csv and a cut per_step.png; with the patched
+    write: half a metrics.json). Now every file of the report is written aside and moved into
+    place whole once all are written, so the previous files stay."""
+    previous = json.dumps({"written": "by an earlier evaluation"})
+    (small_disk / "metrics.json").write_text(previous)
+    before = sorted(p.name for p in small_disk.iterdir())
+    args = ["--workdir", str(trained), "--out", str(small_disk), "--no-attribution"]
+    assert load_cli("evaluate").main(args) == 2
+    err = capsys.readouterr().err
+    assert f"cannot write {small_disk}" in err and "No space left" in err
+    assert "Traceback" not in err
+    assert sorted(p.name for p in small_disk.iterdir()) == before  # nothing half-written left
+    assert (small_disk / "metrics.json").read_text() == previous

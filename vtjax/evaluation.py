@@ -141,7 +141,8 @@ def evaluate(
 
     def write() -> None:
         try:
-            reports.write_report(destination, report, samples, config)
+            with run_lib.replacing(destination) as staging:
+                reports.write_report(staging, report, samples, config)
         except OSError as err:
             raise run_lib.write_error(
                 destination, err, "Free space or pass another --out."

@@ -220,6 +220,8 @@ def explain(
     samples = shown_samples(opened.params, opened.config, iterator, windows, iterator.trial_names)
     folder = opened.destination / "explain"
     try:
-        return write_pictures(folder, samples)
+        with run_lib.replacing(folder) as staging:
+            names = [path.name for path in write_pictures(staging, samples)]
     except OSError as err:
         raise run_lib.write_error(folder, err, "Free space or pass another --out.") from None
+    return [folder / name for name in names]

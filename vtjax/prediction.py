@@ -62,7 +62,8 @@ def predict(
     predictions = np.clip(np.asarray(predictions[0, context - 1 :]), 0.0, 1.0)
     out = run_lib.writable(out, "--out")
     try:
-        write_predictions(out, predictions, first=context)
+        with run_lib.replacing(out) as staging:
+            write_predictions(staging, predictions, first=context)
     except OSError as err:
         raise run_lib.write_error(out, err, "Free space or pass another --out.") from None
     return predictions

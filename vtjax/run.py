@@ -35,6 +35,7 @@ import itertools
 import json
 import os
 import pathlib
+import shutil
 import sys
 import tempfile
 from collections.abc import Iterator
@@ -95,14 +96,44 @@ def write_error(path: pathlib.Path, err: OSError, restart: str) -> RunDirError:
     return RunDirError(f"cannot write {path} ({err.strerror}); stopped. {restart}")
 
 
+@contextlib.contextmanager
+def replacing(folder: str | pathlib.Path) -> Iterator[pathlib.Path]:
+    """A hidden folder inside `folder` for the block to write its files in (any writer:
+    JSON, CSV, matplotlib, Pillow, OpenCV; subfolders too). When the block ends, each file is
+    flushed to disk and moved over its namesake in `folder` (`os.replace`, a rename on the same
+    file system), so a reader or a kill finds every file whole, old or new. When the block
+    raises (a full disk), the hidden folder goes with what it holds and `folder` is left as it
+    was: the previous files or none, never a truncated one."""
+    folder = pathlib.Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    staging = pathlib.Path(tempfile.mkdtemp(prefix=".writing-", dir=folder))
+    try:
+        yield staging
+        written = sorted(p for p in staging.rglob("*") if p.is_file())
+        for path in written:
+            _sync(path)
+        for path in written:
+            target = folder / path.relative_to(staging)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(path, target)
+        for changed in {(folder / p.relative_to(staging)).parent for p in written}:
+            _sync(changed)  # the renames themselves
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _sync(path: pathlib.Path) -> None:
+    descriptor = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
+
+
 def write_atomically(path: pathlib.Path, text: str) -> None:
-    """Replaces `path` by `text` in one step: a reader (or a kill) sees the old or the new file."""
-    temporary = path.with_name(f".{path.name}.tmp")
-    with temporary.open("w") as file:
-        file.write(text)
-        file.flush()
-        os.fsync(file.fileno())
-    os.replace(temporary, path)
+    """Replaces `path` by `text` in one step (`replacing`)."""
+    with replacing(path.parent) as staging:
+        (staging / path.name).write_text(text)
 
 
 def _holds_files(folder: pathlib.Path) -> bool:
