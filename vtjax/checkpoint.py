@@ -165,6 +165,14 @@ class _DrainingLoop(asyncio.SelectorEventLoop):
             self.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
         super().close()
 
+    def call_soon_threadsafe(self, callback, *args, context=None):
+        """As asyncio's, except that a call after the close is dropped: it can only be the
+        result of a read awaited through a bare future (no task to wait for above), which
+        nothing reads any more."""
+        if self.is_closed():
+            return None
+        return super().call_soon_threadsafe(callback, *args, context=context)
+
 
 class _DrainingPolicy(asyncio.DefaultEventLoopPolicy):
     def new_event_loop(self) -> asyncio.AbstractEventLoop:
