@@ -143,7 +143,8 @@ def evaluate(
 
     def write() -> None:
         try:
-            reports.write_report(destination, report, samples, config)
+            with run_lib.replacing(destination) as staging:
+                reports.write_report(staging, report, samples, config)
             tensorboard.write_evaluation(
                 pathlib.Path(workdir), config, report, samples, destination.name
             )
