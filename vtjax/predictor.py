@@ -266,12 +266,12 @@ def conv_algorithms(config: Config) -> dict[str, str]:
     concat_channels = latent * (1 + (model.condition != "none"))
     out = lstm_stages("target_encoder", TARGET_ENCODER, size, 3)
     if model.condition != "none":
-        out |= lstm_stages("condition_encoder", CONDITION_ENCODER, size, 3)
+        out |= lstm_stages("condition_encoder", CONDITION_ENCODER, size, condition_channels(model))
     if model.fusion == "conv":
         out["fusion/conv"] = choice(size // 8, 3, concat_channels)
     elif model.fusion == "convlstm_cbam":
         out |= lstm_stages("fusion", _fusion_stages(model), size // 8, concat_channels)
-    out |= lstm_stages("mask_decoder", MASK_DECODER, size // 8, latent, _skip_channels(width))
+    out |= lstm_stages("mask_decoder", MASK_DECODER, size // 8, latent, _skip_channels(model))
     return out
 
 
