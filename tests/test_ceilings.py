@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from vtjax import ceilings
 from vtjax import config as config_lib
@@ -60,35 +62,35 @@ def truth_world(recorded: dict) -> ceilings.World:
 
 
 def test_full_state_oracle_is_the_noise_free_truth(recorded):
+    # Vision: generate_trial with the camera's noise 0. Touch: the trial's own simulation
+    # rendered without its noise stream (render_trial, checked in tests/test_data_synth.py),
+    # since generate_trial's LED flicker has no off switch in its parameters.
     clean = generate(merged(PINS, NOISE_OFF))
+    params, sim, kin, _ = synth.simulate_trial(
+        INDEX, "screw", "x", 1, SEED, FRAMES, FPS, PINS, framing="interaction"
+    )
+    clean_touch = synth.render_trial(params, sim, kin, SIZE)["tactile"]
     truth = truth_world(recorded)
-    for sense in ("vision", "tactile"):
+    for sense, expected in (("vision", clean["vision"]), ("tactile", clean_touch)):
         oracle = ceilings.TrialOracle(sense, truth, TIMING, "full", [], keep=1)
         prediction, ess = oracle.predict(0, FRAMES, 1)
-        expected = clean[sense][1:].astype(np.float32) / 255
-        error = np.abs(prediction - expected).mean(axis=(1, 2, 3))
-        if sense == "vision":
-            assert ess == 1.0
-            np.testing.assert_array_equal(error, 0.0)
-        else:
-            # generate_trial cannot switch the DIGIT's +-1 % LED flicker off; the oracle
-            # predicts its expectation (no flicker): the frames differ by the flicker alone.
-            assert 0 < error.max() < 0.02
+        assert ess == 1.0
+        np.testing.assert_array_equal(prediction, expected[1:].astype(np.float32) / 255)
     # ... and the recorded frames differ from the noise-free ones by their noise alone.
     noise = np.abs(recorded["vision"].astype(int) - clean["vision"].astype(int))
     assert 0 < noise.mean() / 255 < 0.002
+    flicker = np.abs(recorded["tactile"].astype(int) - clean_touch.astype(int))
+    assert 0 < flicker.mean() / 255 < 0.02
 
 
 def hand_features(trial: dict) -> np.ndarray:
     """The vision context features of docs/experiments.md, from generate_trial's own outputs:
-    finger and object (x, y) in mm, yaw in degrees, indentation in mm, roll in rad."""
+    finger and object (x, y) in mm, yaw in degrees, roll in rad."""
     state = trial["state"]
     body = trial["kin"]["body"][:, :2] * 1000.0
     centre = np.stack([state["obj_x"], state["obj_y"]], axis=1) * 1000.0
-    raw = np.column_stack(
-        [body, centre, np.degrees(state["obj_yaw"]), state["indentation_mm"], state["obj_roll"]]
-    )
-    return raw / np.array([2.0, 2.0, 2.0, 2.0, 2.0, 0.1, 0.5])
+    raw = np.column_stack([body, centre, np.degrees(state["obj_yaw"]), state["obj_roll"]])
+    return raw / np.array([2.0, 2.0, 2.0, 2.0, 2.0, 0.5])
 
 
 def test_no_touch_oracle_is_the_weighted_mixture_of_the_draws(recorded):
@@ -139,7 +141,7 @@ def test_no_touch_oracle_is_the_weighted_mixture_of_the_draws(recorded):
 
 
 def test_prior_draws_come_from_fresh_seeds(recorded):
-    draws = ceilings.prior_worlds(recorded["params"], INDEX, FRAMES, 3, SEED)
+    draws = ceilings.prior_worlds(recorded["params"], INDEX, TIMING, 3, SEED)
     sampled, *_ = synth.simulate_trial(INDEX, "screw", "x", 1, SEED, FRAMES, FPS)
     for draw in draws:  # never the trial's own draw (SeedSequence pads entropy with zeros)
         assert json.dumps(draw.params, sort_keys=True) != json.dumps(sampled, sort_keys=True)
@@ -148,6 +150,59 @@ def test_prior_draws_come_from_fresh_seeds(recorded):
     assert world.params["motion"] == draws[0].params["motion"]
     assert world.params["camera"] == recorded["params"]["camera"]
     assert math.isclose(world.params["object"]["yaw0_deg"], 15.0)
+
+
+def test_prior_draws_follow_the_trials_scene_variant():
+    # A roll_out trial's prior is the roll_out scene's: a ball close to the gel, pushed and
+    # stopped hard, with the scene's own log-uniform rolling deceleration.
+    truth, *_ = synth.simulate_trial(INDEX, "ball_small", "x", 1, SEED, 40, FPS, variant="roll_out")
+    draws = ceilings.prior_worlds(truth, INDEX, ceilings.Timing(40, FPS, SIZE), 16, SEED)
+    a_roll = [d.params["object"]["a_roll"] for d in draws]
+    assert all(d.params["variant"] == "roll_out" for d in draws)
+    assert all(d.params["motion"]["change"]["kind"] == "stop" for d in draws)
+    assert all(d.params["contact"]["gap_mm"] <= 3.0 for d in draws)
+    assert 0.02 <= min(a_roll) and max(a_roll) <= 0.8 and len(set(a_roll)) == len(a_roll)
+
+
+@pytest.fixture(scope="module")
+def roll_out_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ceilings") / "roll_out"
+    synth.synthesize(root, trials=4, objects="roll_out", size=16, frames=24, progress=False)
+    return root
+
+
+def test_ceilings_score_the_windows_evaluation_selects(roll_out_root):
+    # data.windows=before_separation keeps the windows that start in contact and contain the
+    # separation: their count per trial from state.csv, and copy-last-frame on exactly those.
+    seq = 6
+    config = config_lib.load(
+        "configs/control_touch_vision_tactile_action",
+        ["data.image_size=16", f"data.seq_len={seq}", "data.split_ratio=[1,0,3]"],
+    )
+    report = ceilings.ceilings(config, root=roll_out_root, samples=2, keep=1, progress=False)
+    assert report["selection"] == "before_separation"
+    for i, name in enumerate(report["trials"]):
+        with open(roll_out_root / name / "state.csv", encoding="utf-8") as f:
+            contact = [round(float(row["contact"])) for row in csv.DictReader(f)]
+        starts = [
+            s
+            for s in range(len(contact) - seq + 1)
+            if contact[s] == 1 and 0 in contact[s + 1 : s + seq]
+        ]
+        assert report["windows"][i] == len(starts)
+        vision = np.stack(
+            [
+                np.asarray(Image.open(roll_out_root / name / "vision" / f"{k:06d}.png"))
+                for k in range(len(contact))
+            ]
+        ).astype(np.float64)
+        copy_mae = [np.abs(vision[s + 1 : s + seq] - vision[s]).mean() / 255 for s in starts]
+        per_trial = report["variants"]["copy_last_frame"]["mae"]["per_trial"][i]
+        if starts:
+            assert per_trial == pytest.approx(np.mean(copy_mae), rel=1e-5)
+        else:
+            assert per_trial is None
+    assert sum(report["windows"]) > 0
 
 
 def test_recorded_data_has_no_ceilings(tmp_path):

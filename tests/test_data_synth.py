@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vtjax.data import synth, synth_physics, synth_vision
+from vtjax.data import synth, synth_physics, synth_tactile, synth_vision
 
 SIZE, FRAMES = 32, 20
 CLOSE = {"contact": {"gap_mm": 1.0}, "motion": {"start_delay_frames": 0}}  # contact early
@@ -267,3 +267,44 @@ def test_roll_out_balls_separate_after_the_push_and_roll_by_their_a_roll():
             assert lost[0] + 1 >= params["motion"]["change"]["frame"]  # when the finger stops
             rolled.append(kin["centre"][-1, 0] - kin["centre"][lost[0] + 1, 0])
         assert rolled[0] > rolled[1] + 0.01  # the hidden deceleration sets the roll-out (m)
+
+
+def test_render_trial_reproduces_generate_trial_and_renders_noise_free_without_streams():
+    # With the trial's own streams render_trial is generate_trial's renderer; without them no
+    # pixel noise (vision = generate_trial with the camera's noise 0) and no LED flicker (the
+    # reference frame = the bare background, blurred and rounded as synth_tactile.finish does).
+    trial = synth.generate_trial(1, "ball_small", "x", 1, 4, SIZE, 8, variant="roll_out")
+    params, sim, kin, rngs = synth.simulate_trial(1, "ball_small", "x", 1, 4, 8, variant="roll_out")
+    again = synth.render_trial(params, sim, kin, SIZE, rngs)
+    for key in ("vision", "tactile", "tactile_ref"):
+        np.testing.assert_array_equal(again[key], trial[key])
+    np.testing.assert_array_equal(again["visible"], trial["state"]["visible_frac"])
+    clean = synth.render_trial(params, sim, kin, SIZE)
+    quiet = synth.generate_trial(
+        1,
+        "ball_small",
+        "x",
+        1,
+        4,
+        SIZE,
+        8,
+        overrides={"camera": {"noise": 0.0}},
+        variant="roll_out",
+    )
+    np.testing.assert_array_equal(clean["vision"], quiet["vision"])
+    assert not np.array_equal(clean["vision"], trial["vision"])
+    bg = synth_tactile.background(SIZE, params["tactile"])
+    sigma = synth_tactile.SENSOR_BLUR_PX_256 * SIZE / 256
+    blurred = cv2.GaussianBlur(bg, (0, 0), sigma) if sigma >= 0.3 else bg
+    np.testing.assert_array_equal(
+        clean["tactile_ref"], np.clip(blurred + 0.5, 0, 255).astype(np.uint8)
+    )
+
+
+def test_merge_replaces_a_none_base_with_the_override_dict():
+    change = {"frame": 9, "kind": "stop", "factor": 0.0, "rate": 3.0, "pause_frames": 0}
+    assert synth.merge({"a": None, "b": 1}, {"a": {"c": 2}}) == {"a": {"c": 2}, "b": 1}
+    params, *_ = synth.simulate_trial(
+        0, "screw", "x", 1, 4, 20, overrides={"motion": {"change": change}}, variant="approach"
+    )
+    assert params["motion"]["change"] == change  # the approach scene has no speed change

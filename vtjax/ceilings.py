@@ -20,8 +20,8 @@ limits: docs/experiments.md, "Information ceilings". Recorded data has no ceilin
 `ceilings(config)` writes nothing; the CLI writes `ceilings.json`, whose `variants` have the
 `per_trial` layout of `attribution.json`:
 
-    {"split", "trials": [name], "windows": [per trial], "steps", "context_frames", "target",
-     "condition", "samples", "keep", "seed", "dataset",
+    {"split", "trials": [name], "windows": [per trial], "stride", "selection", "steps",
+     "context_frames", "target", "condition", "samples", "keep", "seed", "dataset",
      "variants": {oracle: {score: {"per_trial_step", "per_trial", "mean"}}},
      "gaps": {gap: {score: {"mean", "low", "high", "seeds", "trials"}}},
      "ess": {oracle: mean effective sample size}, "definitions": {...}}
@@ -54,7 +54,6 @@ from vtjax.config import Config
 from vtjax.data import synth
 from vtjax.data import synth_physics as physics
 from vtjax.data import synth_tactile as tactile
-from vtjax.data import synth_vision as vision
 from vtjax.progress import Progress
 
 STREAM = "dynamics_stream"  # the random stream of physics.simulate (stick-slip jitter, drift)
@@ -109,7 +108,7 @@ DEFAULT_SAMPLES, DEFAULT_KEEP, DEFAULT_SEED = 64, 8, 0
 # would otherwise give the very streams of the trial's own (seed, index).
 DRAW_TAG = 0xCE11
 # Kernel bandwidths of the context-frame agreement (docs/experiments.md says why these).
-POSITION_MM, YAW_DEG, INDENTATION_MM, ROLL_RAD = 2.0, 2.0, 0.1, 0.5
+POSITION_MM, YAW_DEG, ROLL_RAD = 2.0, 2.0, 0.5
 IMPRINT_RMS_MM = 0.01
 DEFINITIONS = {
     "full": "every parameter and the dynamics stream of the trial, rendered noise-free: the "
@@ -140,17 +139,18 @@ class World:
 
 @dataclasses.dataclass(frozen=True)
 class Timing:
-    """Frame count and rate of a generated dataset, and its frame size (px)."""
+    """Frame count and rate of a generated dataset, its frame size (px) and its camera framing
+    ("interaction" or "wide", `synth_physics.FRAMINGS`)."""
 
     frames: int
     fps: float
     size: int
+    framing: str = "interaction"
 
 
 def trial_stream(seed: int, index: int) -> np.random.SeedSequence:
-    """The dynamics stream of trial `index` of dataset `seed`, as `synth.simulate_trial`
-    spawns it."""
-    return np.random.SeedSequence([seed, index]).spawn(4)[1]
+    """The dynamics stream of trial `index` of dataset `seed` (`synth.trial_streams`)."""
+    return synth.trial_streams(seed, index)[1]
 
 
 def sampler_kind(params: dict) -> str:
@@ -166,9 +166,10 @@ def simulate(world: World, timing: Timing) -> tuple[dict, dict]:
     return sim, physics.kinematics(world.params, sim, rng)
 
 
-def prior_worlds(params: dict, index: int, frames: int, count: int, seed: int) -> list[World]:
-    """`count` fresh draws of the generator's prior for a trial of this object kind and push
-    direction: `sample_params` and a dynamics stream, from the seed (DRAW_TAG, seed, index, j)."""
+def prior_worlds(params: dict, index: int, timing: Timing, count: int, seed: int) -> list[World]:
+    """`count` fresh draws of the generator's prior for a trial of this object kind, push
+    direction and scene variant, with the dataset's framing and frame rate: `sample_params` and
+    a dynamics stream, from the seed (DRAW_TAG, seed, index, j)."""
     out = []
     for j in range(count):
         param_seed, stream = np.random.SeedSequence([DRAW_TAG, seed, index, j]).spawn(2)
@@ -177,7 +178,10 @@ def prior_worlds(params: dict, index: int, frames: int, count: int, seed: int) -
             sampler_kind(params),
             params["axis"],
             params["direction"],
-            frames,
+            timing.frames,
+            framing=timing.framing,
+            variant=params.get("variant", "push"),
+            fps=timing.fps,
         )
         out.append(World(drawn, stream))
     return out
@@ -214,17 +218,10 @@ def hidden_paths(target: str, oracle: str, imprint: bool = False) -> tuple[str, 
     return tuple(hidden)
 
 
-class _NoNoise:
-    """Stands in for the renderers' random generator: every normal draw is 0, so neither pixel
-    noise nor the DIGIT's LED flicker is added (the frames' expectation over the noise)."""
-
-    def standard_normal(self, size=None, dtype=np.float64):
-        return np.zeros(() if size is None else size, dtype=dtype)
-
-
 class CleanFrames:
     """Noise-free frames `[S, S, 3]` uint8 of one sense of one simulated world, rendered with
-    the generator's renderers on demand and kept.
+    the generator's per-frame renderers (`synth.tactile_frame`, `synth.vision_frame`, with
+    `synth.NoNoise`) on demand and kept.
 
     Worlds that differ only in SIMULATION_ONLY parameters may pass one `shared` dict: a frame is
     then rendered once per distinct simulated state (every per-frame value of sim and kin but
@@ -247,19 +244,12 @@ class CleanFrames:
         return tuple(parts)
 
     def _static(self):
-        """The per-world part of the renderers: the tactile background, or the camera, rays,
-        light and static scene."""
+        """The per-world part of the renderers: the tactile background or the vision view."""
         if "static" not in self._frames:
-            params = self.params
             if self.sense == "tactile":
-                self._frames["static"] = tactile.background(self.size, params["tactile"])
+                self._frames["static"] = tactile.background(self.size, self.params["tactile"])
             else:
-                cam = params["camera"]
-                camera = vision.make_camera(cam, self.size)
-                rays = camera.rays()
-                light = vision.light_direction(cam)
-                static = vision.static_scene(camera, rays, params, light)
-                self._frames["static"] = camera, rays, light, static
+                self._frames["static"] = synth.vision_view(self.params, self.size)
         return self._frames["static"]
 
     def frame(self, k: int) -> np.ndarray:
@@ -269,15 +259,10 @@ class CleanFrames:
         return self._frames[key]
 
     def _render(self, k: int) -> np.ndarray:
-        params, kin = self.params, self.kin
         if self.sense == "tactile":
-            height = synth.tactile_height(params, self.sim, kin, self.size, k)
-            gain = params["tactile"]["gain"]
-            return tactile.render(self._static(), height, gain, 0.0, _NoNoise())
-        camera, rays, light, static = self._static()
-        prims = vision.scene_prims(params, kin, k)
-        color, _ = vision.render_frame(camera, rays, static, prims, params, kin, k, light)
-        return vision.finish(color, camera, params["camera"], _NoNoise())
+            args = (self.params, self.sim, self.kin, self.size, k)
+            return synth.tactile_frame(self._static(), *args, synth.NoNoise())
+        return synth.vision_frame(self._static(), self.params, self.kin, k, synth.NoNoise())[0]
 
     def window(self, start: int, length: int) -> np.ndarray:
         """Frames start .. start + length - 1 as `[length, S, S, 3]` float32 in [0, 1]."""
@@ -289,8 +274,9 @@ def context_features(sense: str, params: dict, sim: dict, kin: dict, size: int, 
     """What a perfect observer reads off the context frame k of `sense`, in kernel bandwidths
     (draws are weighted by exp(-|f - f_true|^2 / 2)): `[F]` float64.
 
-    Vision: the finger's and the object's positions on the table, the object's yaw, the gel's
-    indentation and the rolling angle. Touch: the imprint height map (RMS difference).
+    Vision: the finger's and the object's positions on the table, the object's yaw and the
+    rolling angle; not the gel's sub-millimetre indentation, which the camera does not resolve
+    (the roll_out scene hides its a_roll there). Touch: the imprint height map (RMS difference).
     """
     if sense == "tactile":
         height = synth.tactile_height(params, sim, kin, size, k)
@@ -301,7 +287,6 @@ def context_features(sense: str, params: dict, sim: dict, kin: dict, size: int, 
             kin["body"][k, :2] * 1000.0 / POSITION_MM,
             kin["centre"][k, :2] * 1000.0 / POSITION_MM,
             [math.degrees(kin["obj_yaw"][k]) / YAW_DEG],
-            [sim["pen"][k] / INDENTATION_MM],
             [sim["roll"][k] / ROLL_RAD],
         ]
     )
@@ -438,7 +423,12 @@ def generator_timing(dataset_meta: dict, root, image_size: int) -> Timing:
             f"{image_size}; ceilings render at the generated size. Fix: set data.image_size="
             f"{generator['size']}."
         )
-    return Timing(int(generator["frames"]), float(generator["fps"]), int(generator["size"]))
+    return Timing(
+        int(generator["frames"]),
+        float(generator["fps"]),
+        int(generator["size"]),
+        str(generator.get("framing", "interaction")),
+    )
 
 
 def trial_world(trial: data_lib.Trial, seed: int) -> World:
@@ -475,7 +465,7 @@ def trial_scores(job: TrialJob, draw_source=None) -> tuple[dict, dict]:
     """`{oracle: {score: [W, T-1]}}` over the job's windows (copy-last-frame included) and
     `{oracle: [W]}` effective sample sizes."""
     draw_source = draw_source or prior_worlds
-    draws = draw_source(job.truth.params, job.index, job.timing.frames, job.samples, job.seed)
+    draws = draw_source(job.truth.params, job.index, job.timing, job.samples, job.seed)
     frames = np.stack([job.recorded[s : s + job.seq_len] for s in job.starts])
     frames = frames.astype(np.float32) / np.float32(255)
     out, ess = {}, {}
@@ -501,11 +491,12 @@ def ceilings(
     draw_source=None,
     progress: bool = True,
 ) -> dict:
-    """Every oracle of `config.model.target` (the other sense as the condition) scored on every
-    window of `split` of the run's data (`root`: another dataset folder), windows cut as
-    evaluation cuts them; the report of the module docstring. `draw_source(params, index,
-    frames, count, seed) -> [World]` replaces `prior_worlds` (tests inject hand-made draws;
-    with `workers` > 1 it must be picklable)."""
+    """Every oracle of `config.model.target` (the other sense as the condition) scored on the
+    windows of `split` of the run's data (`root`: another dataset folder) that evaluation
+    scores, cut and selected as it does (`data.select_starts`: data.stride, data.windows); the
+    report of the module docstring. `draw_source(params, index, timing, count, seed) ->
+    [World]` replaces `prior_worlds` (tests inject hand-made draws; with `workers` > 1 it must
+    be picklable)."""
     if config.data.occlude:
         raise CeilingError(
             "data.occlude=true: ceilings model unoccluded context frames only. Fix: set "
@@ -526,7 +517,9 @@ def ceilings(
     for i, name in enumerate(names):
         trial = run_data.dataset.trials[name]
         truth = trial_world(trial, gen_seed)
-        starts = tuple(data_lib.window_starts(trial.n_frames, d.seq_len, d.stride))
+        starts = tuple(data_lib.select_starts(trial, d.seq_len, d.stride, d.windows))
+        if not starts:  # data.windows keeps none of this trial's windows: evaluation skips it
+            continue
         recorded = getattr(trial, target)
         jobs.append(
             TrialJob(
@@ -544,6 +537,7 @@ def ceilings(
                 seed,
             )
         )
+    windows = {job.trial: len(job.starts) for job in jobs}
     accumulator = attribution.TrialAccumulator(len(names), d.seq_len - 1)
     ess: dict[str, list] = {name: [] for name in ORACLES}
     score = functools.partial(trial_scores, draw_source=draw_source)
@@ -572,7 +566,9 @@ def ceilings(
     return {
         "split": split,
         "trials": names,
-        "windows": [len(job.starts) for job in jobs],
+        "windows": [windows.get(i, 0) for i in range(len(names))],
+        "stride": d.stride,
+        "selection": d.windows,
         "steps": d.seq_len - 1,
         "context_frames": context,
         "target": target,

@@ -79,11 +79,28 @@ def trial_plan(objects: str, trials: int, seed: int) -> list[tuple[str, str, int
 
 
 def merge(base: dict, overrides: dict) -> dict:
-    """Nested dict ``base`` with ``overrides`` merged in (a new dict)."""
+    """Nested dict ``base`` with ``overrides`` merged in (a new dict). An override dict whose
+    base value is not a dict (absent, or None like a push without speed change) replaces it."""
     out = dict(base)
     for key, value in overrides.items():
-        out[key] = merge(base[key], value) if isinstance(value, dict) else value
+        both = isinstance(value, dict) and isinstance(base.get(key), dict)
+        out[key] = merge(base[key], value) if both else value
     return out
+
+
+def trial_streams(seed: int, index: int) -> list[np.random.SeedSequence]:
+    """The four random streams of trial ``index`` of dataset ``seed``: its parameters, its
+    dynamics (`physics.simulate`'s jitter and drift, then the kinematics' encoder noise), the
+    tactile and the vision renderer's noise."""
+    return np.random.SeedSequence([seed, index]).spawn(4)
+
+
+class NoNoise:
+    """Stands in for a renderer's random generator: every normal draw is 0, so neither pixel
+    noise nor the DIGIT's LED flicker is added (a frame's expectation over the noise)."""
+
+    def standard_normal(self, size=None, dtype=np.float64):
+        return np.zeros(() if size is None else size, dtype=dtype)
 
 
 def contact_centre(params: dict, sim: dict, k: int) -> tuple[float, float]:
@@ -137,7 +154,7 @@ def simulate_trial(
     Trial ``index`` of dataset ``seed`` always gets the same streams. ``framing`` and
     ``variant``: see `synth_physics.sample_params`.
     """
-    streams = [np.random.default_rng(s) for s in np.random.SeedSequence([seed, index]).spawn(4)]
+    streams = [np.random.default_rng(s) for s in trial_streams(seed, index)]
     params = physics.sample_params(
         streams[0], kind, axis, direction, frames, framing=framing, variant=variant, fps=fps
     )
@@ -146,6 +163,55 @@ def simulate_trial(
     sim = physics.simulate(params, frames, fps, streams[1])
     kin = physics.kinematics(params, sim, streams[1])
     return params, sim, kin, (streams[2], streams[3])
+
+
+def tactile_frame(background: np.ndarray, params, sim, kin, size: int, k: int, rng):
+    """Tactile frame k `[size, size, 3]` uint8 over `tactile.background`; `rng` gives its LED
+    flicker and noise (`NoNoise()`: neither)."""
+    t_params = params["tactile"]
+    height = tactile_height(params, sim, kin, size, k)
+    return tactile.render(background, height, t_params["gain"], t_params["noise"], rng)
+
+
+def vision_view(params: dict, size: int) -> tuple:
+    """The per-trial part of the vision renderer: (camera, rays, light, static scene)."""
+    camera = vision.make_camera(params["camera"], size)
+    rays = camera.rays()
+    light = vision.light_direction(params["camera"])
+    return camera, rays, light, vision.static_scene(camera, rays, params, light)
+
+
+def vision_frame(view: tuple, params: dict, kin: dict, k: int, rng) -> tuple[np.ndarray, float]:
+    """Vision frame k `[S, S, 3]` uint8 of a `vision_view` and the visible fraction of the
+    object; `rng` gives the pixel noise (`NoNoise()`: none)."""
+    camera, rays, light, static = view
+    prims = vision.scene_prims(params, kin, k)
+    color, visible = vision.render_frame(camera, rays, static, prims, params, kin, k, light)
+    return vision.finish(color, camera, params["camera"], rng), visible
+
+
+def render_trial(params: dict, sim: dict, kin: dict, size: int, rngs=None) -> dict:
+    """Every frame of a simulated trial: vision and tactile `[T, size, size, 3]` uint8,
+    tactile_ref `[size, size, 3]` uint8 and visible `[T]` (the object's unhidden share).
+    ``rngs``: the tactile and vision noise streams (`simulate_trial`'s); None
+    renders noise-free (no pixel noise, no LED flicker)."""
+    t_rng, v_rng = (NoNoise(), NoNoise()) if rngs is None else rngs
+    frames = len(sim["pen"])
+    bg = tactile.background(size, params["tactile"])
+    ref = tactile.render(bg, None, params["tactile"]["gain"], params["tactile"]["noise"], t_rng)
+    touch = np.stack([tactile_frame(bg, params, sim, kin, size, k, t_rng) for k in range(frames)])
+    view = vision_view(params, size)
+    images, visible = [], []
+    for k in range(frames):
+        image, vis = vision_frame(view, params, kin, k, v_rng)
+        images.append(image)
+        visible.append(vis)
+    return {
+        "vision": np.stack(images),
+        "tactile": touch,
+        "tactile_ref": ref,
+        "visible": np.array(visible),
+    }
 
 
 def generate_trial(
@@ -169,37 +235,14 @@ def generate_trial(
     sampled parameters (tests pin nuisance factors with it). ``framing`` and ``variant``: see
     `synth_physics.sample_params`.
     """
-    params, sim, kin, (t_rng, v_rng) = simulate_trial(
+    params, sim, kin, rngs = simulate_trial(
         index, kind, axis, direction, seed, frames, fps, overrides, framing, variant
     )
-    t_params, cam_params = params["tactile"], params["camera"]
-    bg = tactile.background(size, t_params)
-    ref = tactile.render(bg, None, t_params["gain"], t_params["noise"], t_rng)
-    touch = np.stack(
-        [
-            tactile.render(
-                bg,
-                tactile_height(params, sim, kin, size, k),
-                t_params["gain"],
-                t_params["noise"],
-                t_rng,
-            )
-            for k in range(frames)
-        ]
-    )
-    camera = vision.make_camera(cam_params, size)
-    rays = camera.rays()
-    light = vision.light_direction(cam_params)
-    static = vision.static_scene(camera, rays, params, light)
-    images, visible, boxes = [], [], []
-    for k in range(frames):
-        prims = vision.scene_prims(params, kin, k)
-        color, vis = vision.render_frame(camera, rays, static, prims, params, kin, k, light)
-        images.append(vision.finish(color, camera, cam_params, v_rng))
-        visible.append(vis)
-        boxes.append(vision.contact_box(camera, params, kin, k, framing == "interaction"))
+    rendered = render_trial(params, sim, kin, size, rngs)
+    camera = vision.make_camera(params["camera"], size)
+    framed = framing == "interaction"
+    boxes = np.array([vision.contact_box(camera, params, kin, k, framed) for k in range(frames)])
     centres = np.array([contact_centre(params, sim, k) for k in range(frames)])
-    boxes = np.array(boxes)
     state = {
         "finger_speed": sim["v_f"],
         "obj_x": kin["centre"][:, 0],
@@ -211,13 +254,13 @@ def generate_trial(
         "indentation_mm": sim["pen"],
         "contact_u_mm": centres[:, 0],
         "contact_v_mm": centres[:, 1],
-        "visible_frac": np.array(visible),
+        "visible_frac": rendered["visible"],
         **{name: boxes[:, i] for i, name in enumerate(("box_y0", "box_x0", "box_y1", "box_x1"))},
     }
     return {
-        "vision": np.stack(images),
-        "tactile": touch,
-        "tactile_ref": ref,
+        "vision": rendered["vision"],
+        "tactile": rendered["tactile"],
+        "tactile_ref": rendered["tactile_ref"],
         "actions": kin["actions"],
         "t": np.arange(frames) / fps,
         "state": state,
