@@ -2,9 +2,10 @@
 
 The built-in generator knows every trial's hidden state. A predictor that knows part of it and
 renders with the generator's own renderer, noise off, is an *oracle* for the inputs that reveal
-that part. Per target sense four oracles are scored on every window of a split, exactly as
-evaluation scores a model (`eval.context_frames` context frames, MAE and moving-region MAE
-against the recorded frames, the moving mask from them):
+that part. Per target sense four oracles are scored on the windows of a split that evaluation
+scores (`data.select_starts`), exactly as evaluation scores a model (`eval.context_frames`
+context frames, MAE and moving-region MAE against the recorded frames, the moving mask from
+them):
 
 - `full`: every parameter and the trial's own dynamics stream: the noise-free truth, so its
   error is the noise floor (the recorded frames' noise and LED flicker);
