@@ -16,10 +16,12 @@ import textwrap
 import threading
 import time
 
+import numpy as np
 import pytest
 
+from vtjax import ceilings, stats, suite, training
 from vtjax import config as config_lib
-from vtjax import stats, suite, training
+from vtjax import run as run_lib
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -339,3 +341,179 @@ def test_processes_starting_together_record_every_ones_seeds(tmp_path):
         thread.join()
     recorded = json.loads((tmp_path / "suite.json").read_text())
     assert sorted(recorded["seeds"]) == list(range(100, 116))
+
+
+def local_suite(tmp_path: pathlib.Path, out: pathlib.Path, straight: pathlib.Path) -> pathlib.Path:
+    """A copy of the straight suite run whose suite (the CI suite with ceilings on and an action
+    control) is a file in tmp_path; returns that file. Every run is finished: nothing trains."""
+    shutil.copytree(straight, out)
+    shutil.rmtree(out / "ceilings", ignore_errors=True)
+    shutil.rmtree(out / "report")
+    local = json.loads((suite.SUITES_DIR / "ci.json").read_text())
+    local["ceilings"] = {"samples": 4, "keep": 2}
+    local["controls"] = [
+        {
+            "control": "act",
+            "group": "tiny",
+            "sense": "action",
+            "with": "vision_action",
+            "without": "vision_only",
+        }
+    ]
+    path = tmp_path / "local.json"
+    path.write_text(json.dumps(local))
+    settings = json.loads((out / "suite.json").read_text())
+    (out / "suite.json").write_text(json.dumps({**settings, "suite": local}))
+    return path
+
+
+def per_trial_scores(out: pathlib.Path, config: str, seed: int) -> dict[str, float]:
+    """{trial: moving-region MAE} of one finished run, read from its attribution.json."""
+    found = list((out / "runs" / f"{config}-seed{seed}").glob("eval*/**/attribution.json"))
+    assert len(found) == 1, found
+    report = json.loads(found[0].read_text())
+    values = report["variants"]["model"]["mae_moving"]["per_trial"]
+    return dict(zip(report["trials"], values, strict=True))
+
+
+def fake_ceilings(calls: list):
+    """A stand-in for ceilings.ceilings: a hand-made report in its documented layout, the
+    oracles' per-trial errors fixed numbers (no rendering), over the split's trials."""
+
+    def compute(config, *, split, samples, keep, seed, workers):
+        calls.append((config.name, split, samples, keep))
+        run_data = run_lib.setup_data(config, run_lib.dataset_root(config))
+        trials = list(run_data.splits[split])
+        errors = {"full": 0.01, "no_condition": 0.012, "no_action": 0.02, "none": 0.025}
+        errors["copy_last_frame"] = 0.05
+        variants = {}
+        for k, (oracle, base) in enumerate(errors.items()):
+            per_trial = [base + 0.001 * (i + k) for i in range(len(trials))]
+            variants[oracle] = {
+                score: {
+                    "per_trial_step": [[v] * (config.data.seq_len - 1) for v in per_trial],
+                    "per_trial": per_trial,
+                    "mean": float(np.mean(per_trial)),
+                }
+                for score in ceilings.SCORES
+            }
+        return {
+            "split": split,
+            "trials": trials,
+            "windows": [1] * len(trials),
+            "steps": config.data.seq_len - 1,
+            "context_frames": config.eval.context_frames,
+            "target": config.model.target,
+            "condition": "tactile",
+            "samples": samples,
+            "keep": keep,
+            "seed": seed,
+            "dataset": "fake",
+            "variants": variants,
+            "gaps": ceilings.gaps(variants),
+            "ess": {oracle: 1.0 for oracle in ceilings.ORACLES},
+            "definitions": {},
+        }
+
+    return compute
+
+
+def test_controls_json_holds_the_ceiling_gap_the_trained_gap_and_the_share(
+    straight, tmp_path, monkeypatch
+):
+    straight, extra = straight
+    out = tmp_path / "out"
+    path = local_suite(tmp_path, out, straight)
+    calls = []
+    monkeypatch.setattr(ceilings, "ceilings", fake_ceilings(calls))
+    suite.run_suite(path, out, overrides=extra)
+    suite.run_suite(path, out, overrides=extra)  # cached: computed once
+    assert calls == [("vision_action", "test", 4, 2)]
+
+    cached = json.loads((out / "ceilings" / "tiny" / suite.CEILINGS_FILE).read_text())
+    oracle = {
+        name: np.mean(cached["report"]["variants"][name]["mae_moving"]["per_trial"])
+        for name in ceilings.ORACLES
+    }
+    # vision_action has no condition sense: action's gain is the no-condition oracles' gap.
+    ceiling_gap = oracle["none"] - oracle["no_condition"]
+    differences = []
+    for seed_with, seed_without in itertools.product([0, 1], repeat=2):  # seeds crossed
+        with_ = per_trial_scores(out, "vision_action", seed_with)
+        without = per_trial_scores(out, "vision_only", seed_without)
+        differences += [without[t] - with_[t] for t in with_]
+    model_gap = np.mean(differences)
+
+    controls = json.loads((out / "report" / "controls.json").read_text())
+    assert len(controls) == 1
+    (control,) = controls
+    assert set(control) == {"control", "sense", "ceiling_gap", "model_gap", "recovered"}
+    assert set(control["model_gap"]) == {"mean", "low", "high"}
+    assert (control["control"], control["sense"]) == ("act", "action")
+    assert control["ceiling_gap"] == pytest.approx(ceiling_gap, rel=1e-9)
+    assert control["model_gap"]["mean"] == pytest.approx(model_gap, rel=1e-9, abs=1e-12)
+    assert control["model_gap"]["low"] <= model_gap <= control["model_gap"]["high"]
+    assert control["recovered"] == pytest.approx(model_gap / ceiling_gap, rel=1e-9, abs=1e-12)
+
+    table = json.loads((out / "report" / "tables.json").read_text())["tables"]["tiny"]
+    rows = table["ceilings"]
+    assert rows["status"] == "computed"
+    for name in ceilings.ORACLES:
+        assert rows["oracles"][name]["mean"] == pytest.approx(oracle[name], rel=1e-9)
+    (pair,) = rows["pairs"]
+    named = [pair[k] for k in ("input", "with", "without")]
+    assert named == ["action", "vision_action", "vision_only"]
+    assert pair["oracle_gap"]["mean"] == pytest.approx(ceiling_gap, rel=1e-9)
+    assert pair["recovered"] == pytest.approx(control["recovered"], rel=1e-9)
+    tables = (out / "report" / "tables.md").read_text()
+    assert "| full information | " in tables and "| without both | " in tables
+    assert "| action | vision_action | vision_only | " in tables
+
+
+def test_recorded_data_reports_no_ceilings_without_failing(straight, tmp_path):
+    straight, extra = straight
+    out = tmp_path / "out"
+    path = local_suite(tmp_path, out, straight)
+    (generated,) = [p for p in (straight.parent / "data").iterdir() if p.is_dir()]
+    recorded = tmp_path / "recorded"
+    shutil.copytree(generated, recorded)
+    meta = json.loads((recorded / "dataset.json").read_text())
+    del meta["generator"]  # what recorded data lacks: the generator that knows its state
+    (recorded / "dataset.json").write_text(json.dumps(meta))
+    overrides = [*extra, f"data.root={recorded}"]
+    settings = json.loads((out / "suite.json").read_text())
+    (out / "suite.json").write_text(json.dumps({**settings, "set": overrides}))
+
+    suite.run_suite(path, out, overrides=overrides)  # the real ceilings.ceilings
+    cached = json.loads((out / "ceilings" / "tiny" / suite.CEILINGS_FILE).read_text())
+    assert cached["status"] == "recorded" and "report" not in cached
+    tables = (out / "report" / "tables.md").read_text()
+    assert "Information ceilings: recorded data: no ceilings" in tables
+    assert "| vision_action | 2 | " in tables  # the models' table is still there
+    (control,) = json.loads((out / "report" / "controls.json").read_text())
+    assert control["ceiling_gap"] is None and control["recovered"] is None
+    assert control["model_gap"] is not None
+
+
+def test_controls_are_checked():
+    paper, _ = suite.load_suite("paper")
+    bad = json.loads(json.dumps(paper))
+    bad["controls"][0]["with"] = "vision_only"
+    with pytest.raises(suite.SuiteError, match="not a config of group"):
+        suite.validate(bad, "paper.json")
+    bad = json.loads(json.dumps(paper))
+    bad["controls"][0]["sense"] = "smell"
+    with pytest.raises(suite.SuiteError, match="choose from"):
+        suite.validate(bad, "paper.json")
+    bad = json.loads(json.dumps(paper))
+    bad["controls"][1]["colour"] = "red"
+    with pytest.raises(suite.SuiteError, match="unknown keys"):
+        suite.validate(bad, "paper.json")
+    settings = suite.settings_for("paper", scale="cpu", seeds=[0], only=None, overrides=[])
+    runs = suite.plan(settings, pathlib.Path("unused"))
+    suite.check_controls(paper, runs)  # p1 and p2 differ by their sense alone
+    swapped = json.loads(json.dumps(paper))
+    control = swapped["controls"][0]
+    control["with"], control["without"] = control["without"], control["with"]
+    with pytest.raises(suite.SuiteError, match="must differ by tactile alone"):
+        suite.check_controls(swapped, runs)

@@ -15,7 +15,10 @@ A suite file (`configs/suites/NAME.json`, docs/experiments.md) holds:
 - `findings`: claims made of paired comparisons (config A better than config B on a metric, in
   an evaluation variant), judged by `vtjax.stats`;
 - `protocol`: the checks that the scale lets the findings show (the proposed model's gain over
-  copy-last-frame and over its shuffled-action baseline).
+  copy-last-frame and over its shuffled-action baseline);
+- `controls`: positive controls, each a pair of configs of one group that differ by one input
+  (`sense`), reported in `OUT/report/controls.json` against the information ceiling;
+- `ceilings`: the settings of the information ceilings (`vtjax.ceilings`), or false for none.
 
 Every (config, seed) is an ordinary run directory `OUT/runs/<config>-seed<k>/` trained with
 `vtjax.training.train` (which resumes from the latest checkpoint), evaluated with
@@ -29,12 +32,18 @@ Several processes may run one suite on one OUT at once (on one machine or severa
 system): each run is executed under its run directory's lock, so each is trained by one
 process and the others skip it (`work_through`); suite.json and the report are updated under
 OUT's shared lock. docs/experiments.md gives the commands.
+
+Once every run is finished, each group's information ceilings (the oracles of `vtjax.ceilings`)
+are computed once, under the lock of `OUT/ceilings/<group>/`, and cached in its
+`ceilings.json`; the report reads that cache only. Recorded data has no ceilings: the cache
+says so and the report prints it.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import os
 import pathlib
@@ -44,17 +53,34 @@ import time
 
 import numpy as np
 
-from vtjax import attribution, evaluation, lock, stats, training
+from vtjax import attribution, ceilings, evaluation, lock, stats, training
 from vtjax import config as config_lib
+from vtjax import data as data_lib
 from vtjax import run as run_lib
 from vtjax.config import Config
 
 SUITES_DIR = pathlib.Path(__file__).resolve().parent.parent / "configs" / "suites"
-SUITE_KEYS = {"description", "seeds", "scales", "groups", "findings", "protocol"}
+SUITE_KEYS = {
+    "description",
+    "seeds",
+    "scales",
+    "groups",
+    "findings",
+    "protocol",
+    "controls",
+    "ceilings",
+}
 GROUP_KEYS = {"title", "configs", "eval", "metrics", "figure", "target"}
 FINDING_KEYS = {"id", "claim", "comparisons", "summary"}
 COMPARISON_KEYS = {"group", "a", "b", "metric", "expect", "eval", "margin"}
 PROTOCOL_KEYS = {"group", "config", "metric", "min_gain_over_copy"}
+CONTROL_KEYS = {"control", "group", "sense", "with", "without"}
+# The input a control measures: the condition sense (the group's target's other sense) or action.
+CONTROL_SENSES = ("vision", "tactile", "action")
+CEILING_KEYS = {"samples", "keep", "seed", "workers"}
+CEILINGS_FILE = "ceilings.json"
+# The score the ceilings, the input gains and the controls are compared on.
+CEILING_METRIC = "mae_moving"
 EVAL_VARIANTS = ("default", "occluded")
 HIGHER_IS_BETTER = {"ssim", "psnr", "ssim_inside", "ssim_outside", "psnr_inside", "psnr_outside"}
 METRIC_NAMES = {
@@ -139,6 +165,30 @@ def validate(suite: dict, where: str) -> dict:
                 raise SuiteError(f"{cat}: eval {comparison['eval']!r} is not run by its group")
     if "protocol" in suite:
         _check_keys(f"{where}: protocol", suite["protocol"], PROTOCOL_KEYS, PROTOCOL_KEYS)
+    names = [control.get("control") for control in suite.get("controls", [])]
+    for i, control in enumerate(suite.get("controls", [])):
+        at = f"{where}: controls[{i}]"
+        _check_keys(at, control, CONTROL_KEYS, CONTROL_KEYS)
+        if names.count(control["control"]) > 1:
+            raise SuiteError(f"{at}: control {control['control']!r} is named twice")
+        group = groups.get(control["group"])
+        if group is None:
+            raise SuiteError(f"{at}: unknown group {control['group']!r}; valid: {list(groups)}")
+        for side in ("with", "without"):
+            if control[side] not in group["configs"]:
+                raise SuiteError(
+                    f"{at}: {side}={control[side]!r} is not a config of group "
+                    f"{control['group']!r}: {group['configs']}"
+                )
+        if control["sense"] not in CONTROL_SENSES:
+            raise SuiteError(f"{at}: sense {control['sense']!r}: choose from {CONTROL_SENSES}")
+    setting = suite.get("ceilings", {})
+    if setting is not False:
+        at = f"{where}: ceilings (an object, or false for none)"
+        _check_keys(at, setting, CEILING_KEYS, set())
+        bad = [k for k, v in setting.items() if not isinstance(v, int) or v < 0]
+        if bad:
+            raise SuiteError(f"{where}: ceilings.{bad[0]}: give a non-negative integer")
     return suite
 
 
@@ -168,6 +218,31 @@ class Run:
     @property
     def name(self) -> str:
         return self.workdir.name
+
+    @property
+    def mark(self) -> pathlib.Path:
+        return self.workdir / DONE
+
+
+@dataclasses.dataclass(frozen=True)
+class CeilingsJob:
+    """The information ceilings of one group, computed once under the lock of `workdir`
+    (`OUT/ceilings/<group>/`) from the group's first config at the first seed; `configs` are
+    all the group's configs, which must share what the ceilings depend on."""
+
+    group: str
+    workdir: pathlib.Path
+    config_name: str
+    configs: tuple[Config, ...]
+    settings: dict  # the suite's "ceilings" object: samples, keep, seed, workers
+
+    @property
+    def name(self) -> str:
+        return f"ceilings-{self.group}"
+
+    @property
+    def mark(self) -> pathlib.Path:
+        return self.workdir / CEILINGS_FILE
 
 
 def selected_groups(suite: dict, only: list[str] | None) -> list[str]:
@@ -310,8 +385,77 @@ def eval_dir(run: Run, variant: str) -> pathlib.Path:
     return evaluation.output_dir(run.workdir, run.config, run.config.eval.split, occlude)
 
 
-def finished(run: Run) -> bool:
-    return (run.workdir / DONE).is_file()
+def finished(run: Run | CeilingsJob) -> bool:
+    return run.mark.is_file()
+
+
+def ceiling_jobs(settings: dict, out: pathlib.Path, runs: list[Run]) -> list[CeilingsJob]:
+    """One CeilingsJob per selected group, none when the suite turns ceilings off; `runs` is
+    the plan (`plan`) of the recorded settings."""
+    suite = settings["suite"]
+    if suite.get("ceilings", {}) is False:
+        return []
+    first = {}
+    for run in runs:
+        first.setdefault(run.config_name, run)
+    jobs = []
+    for group in selected_groups(suite, settings["only"]):
+        names = [n for n in suite["groups"][group]["configs"] if n in first]
+        if names:
+            configs = tuple(first[n].config for n in names)
+            folder = out / "ceilings" / group
+            jobs.append(CeilingsJob(group, folder, names[0], configs, suite.get("ceilings", {})))
+    return jobs
+
+
+def _ceiling_inputs(config: Config) -> dict:
+    """What a group's ceilings depend on: its data, evaluation and target."""
+    fields = config_lib.to_dict(config)
+    return {"data": fields["data"], "eval": fields["eval"], "target": config.model.target}
+
+
+def _generated(config: Config) -> bool:
+    """Whether the config's dataset comes from the built-in generator (its dataset.json names
+    one); anything else is recorded data."""
+    path = run_lib.dataset_root(config) / "dataset.json"
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and isinstance(meta.get("generator"), dict)
+
+
+def execute_ceilings(job: CeilingsJob) -> dict:
+    """Computes one group's ceilings and writes `job.mark`: `{"group", "config", "status",
+    "seconds", "report"}` with status "computed" (report: the `vtjax.ceilings` report), or
+    "recorded" / "unavailable" with the `reason` instead of a report. The caller holds the
+    job's lock."""
+    start = time.perf_counter()
+    config = job.configs[0]
+    entry = {"group": job.group, "config": job.config_name, "split": config.eval.split}
+    differ = any(_ceiling_inputs(other) != _ceiling_inputs(config) for other in job.configs)
+    try:
+        if differ:
+            raise ceilings.CeilingError(
+                f"the configs of group {job.group!r} differ in their data, evaluation or target, "
+                "so no one ceiling serves them all"
+            )
+        s = job.settings
+        report = ceilings.ceilings(
+            config,
+            split=config.eval.split,
+            samples=s.get("samples", ceilings.DEFAULT_SAMPLES),
+            keep=s.get("keep", ceilings.DEFAULT_KEEP),
+            seed=s.get("seed", ceilings.DEFAULT_SEED),
+            workers=s.get("workers", 1),
+        )
+        entry.update(status="computed", report=report)
+    except data_lib.DataError as err:
+        entry.update(status="unavailable" if _generated(config) else "recorded", reason=str(err))
+    entry["seconds"] = round(time.perf_counter() - start, 1)
+    job.workdir.mkdir(parents=True, exist_ok=True)
+    run_lib.write_atomically(job.mark, json.dumps(entry, indent=1))
+    return entry
 
 
 def execute(run: Run) -> dict:
@@ -347,10 +491,11 @@ def _clock(seconds: float) -> str:
     return f"{hours}:{minutes:02d}:{seconds:02d}"
 
 
-def work_through(runs: list[Run], *, wait: bool = True) -> dict[str, dict]:
-    """Executes every unfinished run that no other process holds, in suite order, pass after
-    pass, until every run is finished or, without `wait`, until the others hold all the rest;
-    returns what the others hold (`{run name: its lock file's JSON}`, empty when all finished).
+def work_through(runs: list[Run] | list[CeilingsJob], *, wait: bool = True) -> dict[str, dict]:
+    """Executes every unfinished run (or CeilingsJob) that no other process holds, in suite
+    order, pass after pass, until every run is finished or, without `wait`, until the others
+    hold all the rest; returns what the others hold (`{run name: its lock file's JSON}`, empty
+    when all finished).
 
     A run is executed under its run directory's lock (`vtjax.lock`), so processes on one
     output folder split the runs between them: a run that another process holds is skipped with
@@ -380,14 +525,18 @@ def work_through(runs: list[Run], *, wait: bool = True) -> dict[str, dict]:
                     continue
                 worked = True
                 count = sum(map(finished, runs))
-                print(f"{run.name}: starting ({count} of {len(runs)} runs finished)", flush=True)
-                mark = execute(run)
+                print(f"{run.name}: starting ({count} of {len(runs)} finished)", flush=True)
+                if isinstance(run, CeilingsJob):
+                    mark = execute_ceilings(run)
+                    what = f"{mark['status']} in {mark['seconds']:.0f} s"
+                else:
+                    mark = execute(run)
+                    what = f"train {mark['train_s']:.0f} s, evaluation {mark['eval_s']:.0f} s"
             count = sum(map(finished, runs))
             elapsed = time.perf_counter() - start
             eta = elapsed / (count - finished_before) * (len(runs) - count)
             print(
-                f"{run.name} done: train {mark['train_s']:.0f} s, evaluation "
-                f"{mark['eval_s']:.0f} s; {count} of {len(runs)} runs finished; elapsed "
+                f"{run.name} done: {what}; {count} of {len(runs)} finished; elapsed "
                 f"{_clock(elapsed)}, eta {_clock(eta)}",
                 flush=True,
             )
@@ -405,19 +554,34 @@ def work_through(runs: list[Run], *, wait: bool = True) -> dict[str, dict]:
 
 
 def run_suite(
-    suite_name, out, *, scale="cpu", seeds=None, only=None, overrides=(), wait=True
+    suite_name,
+    out,
+    *,
+    scale="cpu",
+    seeds=None,
+    only=None,
+    overrides=(),
+    wait=True,
+    with_ceilings=True,
 ) -> dict:
     """Executes the suite's unfinished runs beside any other process on `out`
-    (`work_through`), then writes the report; returns the report."""
+    (`work_through`), then, once all are finished, the groups' missing ceilings (unless
+    `with_ceilings` is false), then writes the report; returns the report."""
     out = pathlib.Path(out)
     requested = settings_for(suite_name, scale=scale, seeds=seeds, only=only, overrides=overrides)
     settings = record_settings(out, requested)
-    runs = distinct(plan({**settings, "seeds": requested["seeds"], "only": requested["only"]}, out))
+    planned = plan({**settings, "seeds": requested["seeds"], "only": requested["only"]}, out)
+    check_controls(settings["suite"], planned)
+    runs = distinct(planned)
     todo = [run for run in runs if not finished(run)]
     print(
         f"suite: {len(runs)} runs, {len(runs) - len(todo)} finished, {len(todo)} to do", flush=True
     )
     held = work_through(runs, wait=wait)
+    if not held and with_ceilings:
+        held = work_through(
+            ceiling_jobs({**settings, "only": requested["only"]}, out, planned), wait=wait
+        )
     report = write_report(out)
     if held:
         print(
@@ -533,6 +697,141 @@ def group_table(suite: dict, group: str, scores: dict) -> dict:
     return out
 
 
+def one_input_apart(a: Config, b: Config) -> tuple[str, Config, Config] | None:
+    """(input, config with it, config without it) when `a` and `b` differ by one input alone:
+    "condition" (one has a condition sense, the other `model.condition="none"`) or "action"
+    (`model.use_action`); None otherwise."""
+    da = {**config_lib.to_dict(a), "name": ""}
+    db = {**config_lib.to_dict(b), "name": ""}
+    ma, mb = da.pop("model"), db.pop("model")
+    if da != db:
+        return None
+    differ = {key for key in ma if ma[key] != mb[key]}
+    if differ == {"condition"} and "none" in (a.model.condition, b.model.condition):
+        return ("condition", b, a) if a.model.condition == "none" else ("condition", a, b)
+    if differ == {"use_action"}:
+        return ("action", a, b) if a.model.use_action else ("action", b, a)
+    return None
+
+
+def check_controls(suite: dict, runs: list[Run]) -> None:
+    """Each control's `with` and `without` differ by its sense alone (`one_input_apart`): the
+    condition sense named by `sense`, or action."""
+    configs = {run.config_name: run.config for run in runs}
+    for control in suite.get("controls", []):
+        if control["with"] not in configs or control["without"] not in configs:
+            continue  # its group is not selected
+        apart = one_input_apart(configs[control["with"]], configs[control["without"]])
+        ok = apart is not None and apart[1].name == configs[control["with"]].name
+        if ok and control["sense"] != "action":
+            ok = apart[0] == "condition" and apart[1].model.condition == control["sense"]
+        elif ok:
+            ok = apart[0] == "action"
+        if not ok:
+            raise SuiteError(
+                f"controls {control['control']!r}: {control['with']} and {control['without']} "
+                f"must differ by {control['sense']} alone ({control['with']} using it). Fix: "
+                "name a pair of configs of the group that differ only in model.condition "
+                "(or model.use_action for sense action)"
+            )
+
+
+def read_ceilings(out: pathlib.Path, group: str) -> dict | None:
+    """The cached ceilings of a group (`execute_ceilings`), None before they are computed."""
+    path = out / "ceilings" / group / CEILINGS_FILE
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _per_trial(report: dict, oracle: str) -> np.ndarray:
+    values = report["variants"][oracle][CEILING_METRIC]["per_trial"]
+    values = np.array([np.nan if v is None else v for v in values], dtype=np.float64)
+    return values[~np.isnan(values)][None, :]
+
+
+def input_gain(
+    report: dict | None, scores: dict, input_: str, with_: Config, without: Config
+) -> dict:
+    """What one input is worth on CEILING_METRIC: the oracle gap (the perfect model's gain,
+    with its interval; None without ceilings), the trained gap (`without`'s error minus
+    `with_`'s, paired over test trials, seeds crossed; None while runs are missing) and the
+    share of the oracle gap the trained models recover (`ceilings.recovered_share`)."""
+    out = {"input": input_, "with": with_.name, "without": without.name, "oracle_gap": None}
+    if report is not None:
+        used = with_.model.condition != "none"
+        rows = ceilings.ceiling_rows(report, used, with_.model.use_action)
+        out["oracle_gap"] = rows[f"{input_}_gap"].get(CEILING_METRIC)
+    a = cells(scores.get((with_.name, "default"), []), "model", CEILING_METRIC)
+    b = cells(scores.get((without.name, "default"), []), "model", CEILING_METRIC)
+    pair = aligned(a, b) if a and b else None
+    out["model_gap"] = None if pair is None else stats.improvement(*pair).as_dict()
+    out["recovered"] = None
+    if out["oracle_gap"] is not None and pair is not None:
+        out["recovered"] = ceilings.recovered_share(
+            out["oracle_gap"]["mean"], float(pair[1].mean()), float(pair[0].mean())
+        )
+    return out
+
+
+def ceiling_table(out: pathlib.Path, suite: dict, group: str, configs: dict, scores: dict):
+    """A group's reference rows: the four oracles on CEILING_METRIC (mean [interval] over test
+    trials) and, per pair of its configs one input apart, that input's `input_gain`; or the
+    status (and reason) of ceilings that are off, not computed yet, or impossible."""
+    if suite.get("ceilings", {}) is False:
+        return {"status": "off"}
+    entry = read_ceilings(out, group)
+    if entry is None:
+        return {"status": "not computed"}
+    if entry["status"] != "computed":
+        return {"status": entry["status"], "reason": entry["reason"]}
+    report = entry["report"]
+    names = [n for n in suite["groups"][group]["configs"] if n in configs]
+    pairs = []
+    for a, b in itertools.combinations(names, 2):
+        apart = one_input_apart(configs[a], configs[b])
+        if apart is not None:
+            pairs.append(input_gain(report, scores, *apart))
+    return {
+        "status": "computed",
+        "split": entry["split"],
+        "samples": report["samples"],
+        "keep": report["keep"],
+        "condition": report["condition"],
+        "oracles": {
+            oracle: stats.interval(_per_trial(report, oracle)).as_dict()
+            for oracle in ceilings.ORACLES
+        },
+        "pairs": pairs,
+    }
+
+
+def controls_result(out: pathlib.Path, suite: dict, groups: list[str], configs: dict, scores):
+    """`controls.json`: per control of a selected group `{"control", "sense", "ceiling_gap",
+    "model_gap": {"mean", "low", "high"}, "recovered"}` (docs/experiments.md)."""
+    results = []
+    for control in suite.get("controls", []):
+        if control["group"] not in groups:
+            continue
+        entry = read_ceilings(out, control["group"])
+        report = entry["report"] if entry and entry["status"] == "computed" else None
+        input_ = "action" if control["sense"] == "action" else "condition"
+        gain = input_gain(
+            report, scores, input_, configs[control["with"]], configs[control["without"]]
+        )
+        model_gap = gain["model_gap"]
+        results.append(
+            {
+                "control": control["control"],
+                "sense": control["sense"],
+                "ceiling_gap": gain["oracle_gap"]["mean"] if gain["oracle_gap"] else None,
+                "model_gap": None
+                if model_gap is None
+                else {k: model_gap[k] for k in ("mean", "low", "high")},
+                "recovered": gain["recovered"],
+            }
+        )
+    return results
+
+
 def comparison_result(comparison: dict, scores: dict) -> dict:
     variant = comparison.get("eval", "default")
     metric = comparison["metric"]
@@ -601,12 +900,21 @@ def write_report(out: pathlib.Path) -> dict:
 
 
 def _write_report(out: pathlib.Path) -> dict:
-    settings, runs, scores = collect(out)
-    runs = distinct(runs)
+    settings, planned, scores = collect(out)
+    runs = distinct(planned)
     suite = settings["suite"]
     groups = selected_groups(suite, settings["only"])
     missing = [run.name for run in runs if not finished(run)]
-    tables = {group: group_table(suite, group, scores) for group in groups}
+    configs = {}
+    for run in planned:
+        configs.setdefault(run.config_name, run.config)
+    tables = {
+        group: {
+            **group_table(suite, group, scores),
+            "ceilings": ceiling_table(out, suite, group, configs, scores),
+        }
+        for group in groups
+    }
     findings = []
     for finding in suite.get("findings", []):
         if not all(c["group"] in groups for c in finding["comparisons"]):
@@ -633,6 +941,8 @@ def _write_report(out: pathlib.Path) -> dict:
     run_lib.write_atomically(folder / "tables.json", json.dumps(report, indent=1))
     run_lib.write_atomically(folder / "tables.md", tables_markdown(report))
     run_lib.write_atomically(folder / "findings.md", findings_markdown(report))
+    controls = controls_result(out, suite, groups, configs, scores)
+    run_lib.write_atomically(folder / "controls.json", json.dumps(controls, indent=1))
     for group in groups:
         if suite["groups"][group].get("figure"):
             plot_group(folder / f"{suite['groups'][group]['figure']}.png", suite, group, scores)
@@ -680,7 +990,61 @@ def tables_markdown(report: dict) -> str:
                     got = [interval_cell(row["attribution"].get(m), 5) for m in methods]
                     lines.append(f"| {row['config']} | " + " | ".join(got) + " |")
                 lines.append("")
+        lines += ceilings_markdown(table["ceilings"])
     return "\n".join(lines)
+
+
+# How tables.md names each oracle of `vtjax.ceilings` and the state of a group's ceilings.
+ORACLE_NAMES = {
+    "full": "full information",
+    "no_condition": "without the condition ({condition})",
+    "no_action": "without action",
+    "none": "without both",
+}
+CEILING_STATUS = {
+    "off": "Information ceilings: off (the suite's `ceilings` is false).",
+    "not computed": "Information ceilings: not computed yet (`python -m vtjax.suite run` "
+    "computes them once every run is finished).",
+    "recorded": "Information ceilings: recorded data: no ceilings ({reason}).",
+    "unavailable": "Information ceilings: none ({reason}).",
+}
+
+
+def ceilings_markdown(table: dict) -> list[str]:
+    """A group's ceiling reference rows and input gains (`ceiling_table`), or its status line."""
+    if table["status"] != "computed":
+        return [CEILING_STATUS[table["status"]].format(reason=table.get("reason", "")), ""]
+    lines = [
+        "Information ceilings: what a perfect model reaches with and without each input, "
+        f"moving-region MAE on the {table['split']} split, mean [95 % interval] over trials "
+        f"({table['samples']} prior draws, {table['keep']} kept per window).",
+        "",
+        "| oracle | moving-region MAE |",
+        "| --- | --- |",
+    ]
+    for oracle, value in table["oracles"].items():
+        name = ORACLE_NAMES[oracle].format(condition=table["condition"])
+        lines.append(f"| {name} | {interval_cell(value, 5)} |")
+    lines.append("")
+    if table["pairs"]:
+        lines += [
+            "Gain from one input (error without it minus with it, moving-region MAE): the "
+            "oracle's, the trained models' (paired over test trials, seeds crossed) and the "
+            "share of the oracle's gain the trained models recover.",
+            "",
+            "| input | with | without | oracle gain | trained gain | recovered |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for pair in table["pairs"]:
+            recovered = "—" if pair["recovered"] is None else f"{pair['recovered']:.0%}"
+            input_ = table["condition"] if pair["input"] == "condition" else "action"
+            lines.append(
+                f"| {input_} | {pair['with']} | {pair['without']} | "
+                f"{interval_cell(pair['oracle_gap'], 5)} | {interval_cell(pair['model_gap'], 5)}"
+                f" | {recovered} |"
+            )
+        lines.append("")
+    return lines
 
 
 # How findings.md words each expectation of a comparison (config A ... config B).
@@ -855,6 +1219,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="once other processes on --out hold all the unfinished runs, report and exit "
         "instead of waiting for them (docs/experiments.md: several processes on one folder)",
     )
+    run.add_argument(
+        "--no-ceilings",
+        action="store_true",
+        help="do not compute the groups' information ceilings (the report says so)",
+    )
     report = sub.add_parser("report", help="rebuild OUT/report/ from the finished runs")
     report.add_argument("out", help="the folder of a suite run")
     return parser.parse_args(argv)
@@ -882,6 +1251,7 @@ def main(argv: list[str] | None = None) -> int:
             only=_list(args.only),
             overrides=args.set,
             wait=not args.no_wait,
+            with_ceilings=not args.no_ceilings,
         )
     except (SuiteError, *run_lib.USER_ERRORS) as err:
         print(f"error: {err}", file=sys.stderr)
