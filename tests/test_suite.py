@@ -517,3 +517,19 @@ def test_controls_are_checked():
     control["with"], control["without"] = control["without"], control["with"]
     with pytest.raises(suite.SuiteError, match="must differ by tactile alone"):
         suite.check_controls(swapped, runs)
+    # Groups whose first configs share data, evaluation and target share one computation.
+    jobs = suite.ceiling_jobs(settings, pathlib.Path("unused"), runs)
+    first = {}
+    for run in runs:
+        first.setdefault(run.config_name, config_lib.to_dict(run.config))
+    inputs = {
+        group: json.dumps(
+            [first[spec["configs"][0]][k] for k in ("data", "eval")]
+            + [first[spec["configs"][0]]["model"]["target"]]
+        )
+        for group, spec in paper["groups"].items()
+    }
+    assert sorted(g for job in jobs for g in job.groups) == sorted(paper["groups"])
+    for job in jobs:
+        assert len({inputs[g] for g in job.groups}) == 1
+    assert len(jobs) == len(set(inputs.values())) < len(paper["groups"])

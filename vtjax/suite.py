@@ -2,6 +2,7 @@
 
     python -m vtjax.suite run paper --out results/cpu [--seeds 0,1,2] [--only table3,table4]
                                     [--scale cpu|paper] [--set section.key=value ...] [--no-wait]
+                                    [--no-ceilings]
     python -m vtjax.suite report results/cpu
 
 A suite file (`configs/suites/NAME.json`, docs/experiments.md) holds:
@@ -226,15 +227,20 @@ class Run:
 
 @dataclasses.dataclass(frozen=True)
 class CeilingsJob:
-    """The information ceilings of one group, computed once under the lock of `workdir`
-    (`OUT/ceilings/<group>/`) from the group's first config at the first seed; `configs` are
-    all the group's configs, which must share what the ceilings depend on."""
+    """The information ceilings of the `groups` whose first configs share what ceilings depend
+    on (`_ceiling_inputs`), computed once under the lock of `workdir` (`OUT/ceilings/<first
+    group>/`) from the first group's first config at the first seed; `configs` are all the
+    groups' configs, which must share those inputs too."""
 
-    group: str
+    groups: tuple[str, ...]
     workdir: pathlib.Path
     config_name: str
     configs: tuple[Config, ...]
     settings: dict  # the suite's "ceilings" object: samples, keep, seed, workers
+
+    @property
+    def group(self) -> str:
+        return self.groups[0]
 
     @property
     def name(self) -> str:
@@ -390,22 +396,31 @@ def finished(run: Run | CeilingsJob) -> bool:
 
 
 def ceiling_jobs(settings: dict, out: pathlib.Path, runs: list[Run]) -> list[CeilingsJob]:
-    """One CeilingsJob per selected group, none when the suite turns ceilings off; `runs` is
-    the plan (`plan`) of the recorded settings."""
+    """The CeilingsJobs of the selected groups, one per distinct `_ceiling_inputs` of their
+    first configs (Tables 1 and 2 share their data: one computation); none when the suite turns
+    ceilings off. `runs` is the plan (`plan`) of the recorded settings."""
     suite = settings["suite"]
     if suite.get("ceilings", {}) is False:
         return []
     first = {}
     for run in runs:
         first.setdefault(run.config_name, run)
-    jobs = []
+    jobs: dict[str, CeilingsJob] = {}
     for group in selected_groups(suite, settings["only"]):
         names = [n for n in suite["groups"][group]["configs"] if n in first]
-        if names:
-            configs = tuple(first[n].config for n in names)
+        if not names:
+            continue
+        configs = tuple(first[n].config for n in names)
+        key = json.dumps(_ceiling_inputs(configs[0]), sort_keys=True)
+        if key in jobs:
+            job = jobs[key]
+            jobs[key] = dataclasses.replace(
+                job, groups=(*job.groups, group), configs=(*job.configs, *configs)
+            )
+        else:
             folder = out / "ceilings" / group
-            jobs.append(CeilingsJob(group, folder, names[0], configs, suite.get("ceilings", {})))
-    return jobs
+            jobs[key] = CeilingsJob((group,), folder, names[0], configs, suite.get("ceilings", {}))
+    return list(jobs.values())
 
 
 def _ceiling_inputs(config: Config) -> dict:
@@ -432,7 +447,7 @@ def execute_ceilings(job: CeilingsJob) -> dict:
     job's lock."""
     start = time.perf_counter()
     config = job.configs[0]
-    entry = {"group": job.group, "config": job.config_name, "split": config.eval.split}
+    entry = {"groups": list(job.groups), "config": job.config_name, "split": config.eval.split}
     differ = any(_ceiling_inputs(other) != _ceiling_inputs(config) for other in job.configs)
     try:
         if differ:
@@ -736,10 +751,17 @@ def check_controls(suite: dict, runs: list[Run]) -> None:
             )
 
 
-def read_ceilings(out: pathlib.Path, group: str) -> dict | None:
-    """The cached ceilings of a group (`execute_ceilings`), None before they are computed."""
-    path = out / "ceilings" / group / CEILINGS_FILE
-    return json.loads(path.read_text()) if path.is_file() else None
+def read_ceilings(jobs: list[CeilingsJob], group: str) -> dict | None:
+    """The cached ceilings of a group (`execute_ceilings`), None before they are computed: the
+    first of the folders of its job's groups that holds them (which group of a job comes first
+    depends on `--only`)."""
+    for job in jobs:
+        if group in job.groups:
+            for name in job.groups:
+                path = job.workdir.parent / name / CEILINGS_FILE
+                if path.is_file():
+                    return json.loads(path.read_text())
+    return None
 
 
 def _per_trial(report: dict, oracle: str) -> np.ndarray:
@@ -772,13 +794,13 @@ def input_gain(
     return out
 
 
-def ceiling_table(out: pathlib.Path, suite: dict, group: str, configs: dict, scores: dict):
+def ceiling_table(jobs: list[CeilingsJob], suite: dict, group: str, configs: dict, scores):
     """A group's reference rows: the four oracles on CEILING_METRIC (mean [interval] over test
     trials) and, per pair of its configs one input apart, that input's `input_gain`; or the
     status (and reason) of ceilings that are off, not computed yet, or impossible."""
     if suite.get("ceilings", {}) is False:
         return {"status": "off"}
-    entry = read_ceilings(out, group)
+    entry = read_ceilings(jobs, group)
     if entry is None:
         return {"status": "not computed"}
     if entry["status"] != "computed":
@@ -804,14 +826,14 @@ def ceiling_table(out: pathlib.Path, suite: dict, group: str, configs: dict, sco
     }
 
 
-def controls_result(out: pathlib.Path, suite: dict, groups: list[str], configs: dict, scores):
+def controls_result(jobs: list[CeilingsJob], suite: dict, groups: list[str], configs, scores):
     """`controls.json`: per control of a selected group `{"control", "sense", "ceiling_gap",
     "model_gap": {"mean", "low", "high"}, "recovered"}` (docs/experiments.md)."""
     results = []
     for control in suite.get("controls", []):
         if control["group"] not in groups:
             continue
-        entry = read_ceilings(out, control["group"])
+        entry = read_ceilings(jobs, control["group"])
         report = entry["report"] if entry and entry["status"] == "computed" else None
         input_ = "action" if control["sense"] == "action" else "condition"
         gain = input_gain(
@@ -908,10 +930,11 @@ def _write_report(out: pathlib.Path) -> dict:
     configs = {}
     for run in planned:
         configs.setdefault(run.config_name, run.config)
+    jobs = ceiling_jobs(settings, out, planned)
     tables = {
         group: {
             **group_table(suite, group, scores),
-            "ceilings": ceiling_table(out, suite, group, configs, scores),
+            "ceilings": ceiling_table(jobs, suite, group, configs, scores),
         }
         for group in groups
     }
@@ -941,7 +964,7 @@ def _write_report(out: pathlib.Path) -> dict:
     run_lib.write_atomically(folder / "tables.json", json.dumps(report, indent=1))
     run_lib.write_atomically(folder / "tables.md", tables_markdown(report))
     run_lib.write_atomically(folder / "findings.md", findings_markdown(report))
-    controls = controls_result(out, suite, groups, configs, scores)
+    controls = controls_result(jobs, suite, groups, configs, scores)
     run_lib.write_atomically(folder / "controls.json", json.dumps(controls, indent=1))
     for group in groups:
         if suite["groups"][group].get("figure"):
