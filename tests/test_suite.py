@@ -533,3 +533,10 @@ def test_controls_are_checked():
     for job in jobs:
         assert len({inputs[g] for g in job.groups}) == 1
     assert len(jobs) == len(set(inputs.values())) < len(paper["groups"])
+    bad = json.loads(json.dumps(paper))
+    bad["ceilings"] = {"samples": 4, "keep": 8}
+    with pytest.raises(suite.SuiteError, match="keep must be in 1..samples"):
+        suite.validate(bad, "paper.json")
+    bad["ceilings"] = {"draws": 4}
+    with pytest.raises(suite.SuiteError, match="unknown keys"):
+        suite.validate(bad, "paper.json")

@@ -190,6 +190,9 @@ def validate(suite: dict, where: str) -> dict:
         bad = [k for k, v in setting.items() if not isinstance(v, int) or v < 0]
         if bad:
             raise SuiteError(f"{where}: ceilings.{bad[0]}: give a non-negative integer")
+        samples = setting.get("samples", ceilings.DEFAULT_SAMPLES)
+        if not 1 <= setting.get("keep", ceilings.DEFAULT_KEEP) <= samples:
+            raise SuiteError(f"{where}: ceilings.keep must be in 1..samples ({samples})")
     return suite
 
 
