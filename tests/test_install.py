@@ -15,6 +15,8 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 # Imported by JAX, not by vtjax: without it `jax_compilation_cache_max_size`, which
 # `vtjax.compiler.use_cache` sets, fails on every cache read and write.
 NEEDED_BY_JAX = {"filelock"}
+# Packages the code imports only when present, each declared in its own extra.
+OPTIONAL = {"torch": "torch", "tensorboardX": "tensorboard"}
 
 
 def _declared() -> tuple[set[str], dict[str, set[str]]]:
@@ -54,7 +56,7 @@ def test_every_imported_package_is_a_declared_dependency():
     missing = []
     for module in sorted(_imported_modules() | NEEDED_BY_JAX):
         provided_by = {_normalise(d) for d in distributions.get(module, [module])}
-        allowed = extras["torch"] if module == "torch" else dependencies
+        allowed = extras[OPTIONAL[module]] if module in OPTIONAL else dependencies
         if not provided_by & allowed:
             missing.append(f"{module} (from {', '.join(sorted(provided_by))})")
     assert not missing, f"imported but not declared in pyproject.toml: {missing}"

@@ -53,15 +53,20 @@ def read_events(path) -> list:
 
 
 def summaries(folder) -> tuple[dict, dict]:
-    """`{(tag, step): float scalar}` and `{(tag, step): PNG bytes}` over every event file."""
+    """`{(tag, step): float scalar}` and `{(tag, step): PNG bytes}` over every event file; a
+    tag written again at the same step in a later file (the shared run evaluated again by
+    another test) keeps its last value, as TensorBoard shows it. Within one file a tag is
+    written once per step."""
     scalars, images = {}, {}
     files = sorted(folder.glob("events.out.tfevents.*"))
     assert files, f"no event file in {folder}"
     for path in files:
+        seen = set()
         for event in read_events(path):
             for value in event.summary.value:
                 key = (value.tag, event.step)
-                assert key not in scalars and key not in images, key
+                assert key not in seen, key
+                seen.add(key)
                 if value.HasField("image"):
                     images[key] = value.image.encoded_image_string
                 else:
@@ -86,7 +91,7 @@ def test_training_events_hold_the_metrics_rows(tiny_run):
     assert {("val/mae_moving", 2), ("val/copy_last_frame_mae", 4), ("train/loss", 1)} <= set(
         expected
     )
-    training = {key: value for key, value in scalars.items() if key[0].split("/")[0] != "eval"}
+    training = {k: v for k, v in scalars.items() if k[0].split("/")[0] in ("train", "val")}
     assert training.keys() == expected.keys()
     for key, value in expected.items():
         assert np.float32(training[key]) == value, key
@@ -101,7 +106,8 @@ def test_evaluation_events_hold_the_scores_and_the_sample_frames(tiny_run):
             got = scalars[(f"eval/{method}/{name}", step)]
             assert np.float32(got) == np.float32(report[method][f"{name}_mean"])
     gifs = sorted((tiny_run / "eval").glob("sample*.gif"))
-    assert sorted(tag for tag, _ in images) == [f"eval/sample{i}" for i in range(len(gifs))]
+    shown = sorted(tag for tag, _ in images if tag.startswith("eval/"))
+    assert shown == [f"eval/sample{i}" for i in range(len(gifs))]
     picture = np.asarray(Image.open(io.BytesIO(images[("eval/sample0", step)])).convert("RGB"))
     frames = []
     with Image.open(gifs[0]) as gif:

@@ -145,9 +145,12 @@ def evaluate(
         try:
             with run_lib.replacing(destination) as staging:
                 reports.write_report(staging, report, samples, config)
-            tensorboard.write_evaluation(
-                pathlib.Path(workdir), config, report, samples, destination.name
-            )
+            if destination.resolve().parent == pathlib.Path(workdir).resolve():
+                # Only folders of the run itself: an --out elsewhere may share a folder name
+                # with another protocol's and would mix their scores under one tag.
+                tensorboard.write_evaluation(
+                    pathlib.Path(workdir), config, report, samples, destination.name
+                )
         except OSError as err:
             raise run_lib.write_error(
                 destination, err, "Free space or pass another --out."

@@ -9,9 +9,11 @@ which costs a few seconds at the start of a run.
 - Training (`open_training_log`): the scalars `SCALARS` of every train and validation row,
   tagged `train/<name>` and `val/<name>` at the row's step. A resumed run purges the events
   after the step it resumed from, as metrics.jsonl moves its rows of those steps aside.
-- Evaluation (`write_evaluation`): at the checkpoint's step, the mean scores of the model and
-  the baselines (`<eval folder>/<method>/<score>`) and one image per shown sample: its GIF
-  frames (`vtjax.reports.sample_frames`) stacked top to bottom (`<eval folder>/sample<i>`).
+- Evaluation (`write_evaluation`, for evaluation folders inside the run directory such as
+  `eval/` and `eval-val/`; an `--out` elsewhere writes no events): at the checkpoint's step,
+  the mean scores of the model and the baselines (`<eval folder>/<method>/<score>`) and one
+  image per shown sample: its GIF frames (`vtjax.reports.sample_frames`) stacked top to
+  bottom (`<eval folder>/sample<i>`).
 
 Only process 0 writes.
 """
