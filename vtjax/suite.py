@@ -134,6 +134,20 @@ def list_suites() -> list[str]:
     return sorted(p.stem for p in SUITES_DIR.glob("*.json"))
 
 
+def _group_with(at: str, groups: dict, entry: dict, sides: tuple[str, ...]) -> dict:
+    """The group `entry["group"]` names, checked to hold the configs `entry` names in `sides`."""
+    group = groups.get(entry["group"])
+    if group is None:
+        raise SuiteError(f"{at}: unknown group {entry['group']!r}; valid: {list(groups)}")
+    for side in sides:
+        if entry[side] not in group["configs"]:
+            raise SuiteError(
+                f"{at}: {side}={entry[side]!r} is not a config of group "
+                f"{entry['group']!r}: {group['configs']}"
+            )
+    return group
+
+
 def validate(suite: dict, where: str) -> dict:
     """Checks a suite's structure and cross-references; returns it unchanged."""
     _check_keys(where, suite, SUITE_KEYS, {"scales", "groups", "seeds"})
@@ -151,15 +165,7 @@ def validate(suite: dict, where: str) -> dict:
         for j, comparison in enumerate(finding["comparisons"]):
             cat = f"{at}.comparisons[{j}]"
             _check_keys(cat, comparison, COMPARISON_KEYS, {"group", "a", "b", "metric", "expect"})
-            group = groups.get(comparison["group"])
-            if group is None:
-                raise SuiteError(f"{cat}: unknown group {comparison['group']!r}")
-            for side in ("a", "b"):
-                if comparison[side] not in group["configs"]:
-                    raise SuiteError(
-                        f"{cat}: {side}={comparison[side]!r} is not a config of group "
-                        f"{comparison['group']!r}: {group['configs']}"
-                    )
+            group = _group_with(cat, groups, comparison, ("a", "b"))
             if comparison["expect"] not in stats.EXPECTATIONS:
                 raise SuiteError(f"{cat}: expect must be one of {stats.EXPECTATIONS}")
             if comparison.get("eval", "default") not in group.get("eval", ["default"]):
@@ -172,15 +178,7 @@ def validate(suite: dict, where: str) -> dict:
         _check_keys(at, control, CONTROL_KEYS, CONTROL_KEYS)
         if names.count(control["control"]) > 1:
             raise SuiteError(f"{at}: control {control['control']!r} is named twice")
-        group = groups.get(control["group"])
-        if group is None:
-            raise SuiteError(f"{at}: unknown group {control['group']!r}; valid: {list(groups)}")
-        for side in ("with", "without"):
-            if control[side] not in group["configs"]:
-                raise SuiteError(
-                    f"{at}: {side}={control[side]!r} is not a config of group "
-                    f"{control['group']!r}: {group['configs']}"
-                )
+        _group_with(at, groups, control, ("with", "without"))
         if control["sense"] not in CONTROL_SENSES:
             raise SuiteError(f"{at}: sense {control['sense']!r}: choose from {CONTROL_SENSES}")
     setting = suite.get("ceilings", {})
