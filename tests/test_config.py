@@ -196,7 +196,8 @@ def test_marked_fields_decide_what_resume_may_change_and_what_compiles_alike():
     assert {"train.steps", "train.log_every", "train.devices", "name"} <= resumable
     assert not {"train.learning_rate", "train.seed", "model.width"} & resumable
     new_fields = {"train.region_weight", "train.loss_region", "model.condition_next"}
-    assert not {*new_fields, "model.condition_skip", "model.cbam_min_hidden"} & resumable
+    new_fields |= {"model.condition_skip", "model.cbam_min_hidden", "model.generated_image"}
+    assert not new_fields & resumable
     base = load(CONFIGS / "quickstart.json")
     # bookkeeping and host-only fields share the compiled code; the others do not
     for override in ("train.steps=7", "train.seed=3", "eval.num_samples=1", "data.prefetch=0"):
@@ -211,6 +212,7 @@ def test_marked_fields_decide_what_resume_may_change_and_what_compiles_alike():
         "model.condition_next=true",
         "model.condition_skip=true",
         "model.cbam_min_hidden=4",
+        "model.generated_image=true",
     ):
         assert state.compile_key(load(CONFIGS / "quickstart.json", override)) != state.compile_key(
             base

@@ -431,6 +431,46 @@ def test_condition_skip_reaches_the_mask_decoder_when_the_fusion_path_is_cut():
     assert norms[True, "cut"] > 0  # the skip carries one of its own
 
 
+def test_generated_image_paints_what_no_kernel_can_move_from_the_previous_frame():
+    """Every candidate of the paper's composite is a convex mix of x_t's neighbours, so a flat
+    x_t of 0.2 can give nothing above 0.2. With `model.generated_image`, mask logits that put all weight
+    on the last candidate and an image head of bias b give sigmoid(b) at every pixel, the
+    formula, whatever x_t shows; and the mask count is N + 2. (The kernels' zero padding can
+    darken the border, never brighten it.)"""
+    batch = make_batch(7, steps=2)
+    frame = jnp.full_like(batch["vision"][:, 0], 0.2)
+    outputs = {}
+    for generated in (False, True):
+        config = tiny(generated_image=generated, width=0.25)
+        params = model.init_params(config, jax.random.key(8))
+        state = predictor.zero_state(config, B)
+        prediction, _, aux = predictor.step(
+            params, config, state, frame, batch["tactile"][:, 0], batch["action"][:, 1]
+        )
+        assert aux["masks"].shape[-1] == config.model.num_kernels + 1 + generated
+        outputs[generated] = (params, config, state, prediction)
+    assert float(outputs[False][3].max()) <= 0.2 + 1e-6  # nothing brighter than x_t is reachable
+    params, config, state, _ = outputs[True]
+    decoder = dict(params["mask_decoder"])
+    n = config.model.num_kernels + 2
+    decoder["logits"] = {
+        "kernel": jnp.zeros_like(decoder["logits"]["kernel"]),
+        "bias": jnp.where(jnp.arange(n) == n - 1, 50.0, -50.0),
+    }
+    bias = jnp.array([1.5, -0.5, 0.0])
+    decoder["image"] = {"kernel": jnp.zeros_like(decoder["image"]["kernel"]), "bias": bias}
+    prediction, _, _ = predictor.step(
+        {**params, "mask_decoder": decoder},
+        config,
+        state,
+        frame,
+        batch["tactile"][:, 0],
+        batch["action"][:, 1],
+    )
+    expected = np.broadcast_to(1 / (1 + np.exp(-np.asarray(bias))), prediction.shape)
+    np.testing.assert_allclose(prediction, expected, atol=1e-6)
+
+
 def shapes_of(config):
     init = functools.partial(model.init_params, config)
     return model.param_shapes(jax.eval_shape(init, jax.random.key(0)))

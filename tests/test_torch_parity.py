@@ -358,7 +358,15 @@ CASES = [
         "convlstm_cbam",
         fields=(("condition_next", True), ("condition_skip", True), ("cbam_min_hidden", 4)),
     ),
-    Case("tactile", "vision", False, "conv", 1, occluded=True, fields=(("condition_next", True),)),
+    Case(
+        "tactile",
+        "vision",
+        False,
+        "conv",
+        1,
+        occluded=True,
+        fields=(("condition_next", True), ("generated_image", True)),
+    ),
 ]
 # The rest of the full product, collected only when asked for (VTJAX_FULL_PARITY=1).
 REST = [

@@ -86,8 +86,9 @@ class ModelConfig:
     precision); parameters, optimiser state, loss and metrics stay float32.
     `condition_next` also feeds the condition frame of the predicted step, `condition_skip`
     adds the condition encoder's features to the mask decoder's skips, `cbam_min_hidden` is the
-    least hidden width of CBAM's channel MLP; their defaults are the paper's model
-    (docs/model.md, section 8).
+    least hidden width of CBAM's channel MLP, `generated_image` composites a decoded image as
+    one more candidate (Finn et al.'s "from scratch" image); their defaults are the paper's
+    model (docs/model.md, section 8).
     `conv_algorithm` is how the stride-1 3x3 and 5x5 convolutions (the ConvLSTM gates) run:
     "direct", "winograd" (F(4x4, r x r) minimal filtering, fewer multiplies, more rounding) or
     "auto" (Winograd where it measured faster; docs/speed.md).
@@ -107,6 +108,7 @@ class ModelConfig:
     cbam_min_hidden: int = 1
     condition_next: bool = False
     condition_skip: bool = False
+    generated_image: bool = False
     layer_norm_epsilon: float = 1e-5
     unroll: bool = False
     remat: bool = False

@@ -71,6 +71,7 @@ KEY_MAP = (
     ("mask_decoder/up3",               "mask_decoder.deconv3",             CONV_T),
     ("mask_decoder/up3_norm",          "mask_decoder.norm3",               NORM),
     ("mask_decoder/logits",            "mask_decoder.masks",               CONV),
+    ("mask_decoder/image",             "mask_decoder.image",               CONV),
 )
 # fmt: on
 

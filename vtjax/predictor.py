@@ -22,7 +22,10 @@ Sizes for an H x W input (the paper: 256 x 256); every channel count is multipli
 
 Off by default (docs/model.md, section 8): `model.condition_next` also feeds the condition frame
 t + 1 (6 input channels), `model.condition_skip` adds the condition encoder's enc0 and enc1 to
-the decoder's skips, `model.cbam_min_hidden` floors CBAM's hidden width.
+the decoder's skips, `model.cbam_min_hidden` floors CBAM's hidden width, and
+`model.generated_image` adds Finn et al.'s "from scratch" image (conv1x1 -> 3 of the decoder's
+last features, sigmoid) as one more composited candidate with its own mask N + 1, so the model
+can paint what no kernel can move from x_t (a contact that appears on a flat gel).
 
 Decisions where the paper is silent (also in the README): LayerNorm eps 1e-5 (1e-12 for TF
 parity via `model.layer_norm_epsilon`); one fusion ConvLSTM by default (Figure 2's caption says
@@ -156,6 +159,12 @@ def _skip_channels(model) -> dict:
     }
 
 
+def num_masks(model) -> int:
+    """Composited candidates: x_t, the N kernels' images and, with `model.generated_image`,
+    the generated image."""
+    return model.num_kernels + 1 + model.generated_image
+
+
 def condition_channels(model) -> int:
     """Input channels of the condition encoder: the condition frame of step t, and with
     `model.condition_next` also that of the predicted step t + 1."""
@@ -218,7 +227,11 @@ def init_params(config: Config, key: jax.Array) -> dict:
     params["cdna_kernels"] = layers.init_dense(keys["kernels"], (size // 8) ** 2 * latent, n_taps)
     k_dec, k_logits = jax.random.split(keys["decoder"])
     decoder = _init_stages(k_dec, MASK_DECODER, size // 8, latent, width, _skip_channels(model))
-    decoder["logits"] = layers.init_conv(k_logits, 1, scaled(64, width), model.num_kernels + 1)
+    decoder["logits"] = layers.init_conv(k_logits, 1, scaled(64, width), num_masks(model))
+    if model.generated_image:
+        decoder["image"] = layers.init_conv(
+            jax.random.fold_in(k_logits, 1), 1, scaled(64, width), 3
+        )
     params["mask_decoder"] = decoder
     return params
 
@@ -282,7 +295,8 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
     `model.condition_next` `[B, H, W, 6]`: the condition frames t and t + 1 on channels),
     action `[B, A]` or None.
     Returns (prediction x_{t+1} `[B, H, W, 3]`, new state, aux) with aux = {"masks":
-    `[B, H, W, N+1]`, "kernels": `[B, k, k, N]`, "latent": f_c `[B, H/8, W/8, 64w]`}, and with
+    `[B, H, W, N+1]` (`[B, H, W, N+2]` with `model.generated_image`, the last weighting the
+    generated image), "kernels": `[B, k, k, N]`, "latent": f_c `[B, H/8, W/8, 64w]`}, and with
     the ConvLSTM + CBAM fusion also CBAM's gates "channel_attention" `[B, 128w]` and
     "spatial_attention" `[B, H/8, W/8, 1]`.
     """
@@ -349,6 +363,9 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
     )
     logits = layers.conv(params["mask_decoder"]["logits"], decoded, dtype=dtype)
     masks = jax.nn.softmax(logits, axis=-1)
+    if model.generated_image:
+        image = jax.nn.sigmoid(layers.conv(params["mask_decoder"]["image"], decoded, dtype=dtype))
+        transformed = jnp.concatenate([transformed, image[:, None].astype(transformed.dtype)], 1)
     prediction = cdna.composite(frame, transformed, masks)
     aux = {"masks": masks, "kernels": kernels, "latent": latent}
     if model.fusion == "convlstm_cbam":

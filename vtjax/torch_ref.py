@@ -241,10 +241,13 @@ class ConvLSTMCBAMFusion(nn.Module):
 
 
 class MaskDecoder(nn.Module):
-    """f_c `[B, 64w, H/8, W/8]` -> N + 1 softmax masks `[B, N + 1, H, W]`, with encoder skips
+    """f_c `[B, 64w, H/8, W/8]` -> softmax masks `[B, num_masks, H, W]` and, with
+    `generated_image`, the generated image `[B, 3, H, W]` (else None), with encoder skips
     (`skip_encoders` of them concatenated at each, 32w channels each)."""
 
-    def __init__(self, ch, num_masks: int, eps: float, skip_encoders: int = 1):
+    def __init__(
+        self, ch, num_masks: int, eps: float, skip_encoders: int = 1, generated_image=False
+    ):
         super().__init__()
         skip = skip_encoders * ch(32)
         self.deconv1 = ConvTranspose2dSame(ch(64), ch(64), 3, stride=2)
@@ -254,6 +257,7 @@ class MaskDecoder(nn.Module):
         self.deconv3 = ConvTranspose2dSame(ch(32) + skip, ch(64), 3, stride=2, bias=False)
         self.norm3 = LayerNorm2d(ch(64), eps)
         self.masks = nn.Conv2d(ch(64), num_masks, 1)
+        self.image = nn.Conv2d(ch(64), 3, 1) if generated_image else None
 
     def forward(self, x: torch.Tensor, skips, state=None):
         skip0, skip1 = skips
@@ -261,7 +265,8 @@ class MaskDecoder(nn.Module):
         x, s1 = self.lstm1(F.relu(self.deconv1(x)), s1)
         x, s2 = self.lstm2(F.relu(self.deconv2(torch.cat([x, skip1], 1))), s2)
         x = F.relu(self.norm3(self.deconv3(torch.cat([x, skip0], 1))))
-        return torch.softmax(self.masks(x), dim=1), (s1, s2)
+        image = None if self.image is None else torch.sigmoid(self.image(x))
+        return torch.softmax(self.masks(x), dim=1), image, (s1, s2)
 
 
 def normalize_kernels(raw: torch.Tensor) -> torch.Tensor:
@@ -330,7 +335,9 @@ class Predictor(nn.Module):
         self.bottleneck = nn.Conv2d(fused + (m.action_dim if m.use_action else 0), ch(64), 1)
         side = config.data.image_size // 8
         self.cdna_fc = nn.Linear(ch(64) * side * side, m.num_kernels * m.kernel_size**2)
-        self.mask_decoder = MaskDecoder(ch, m.num_kernels + 1, eps, 1 + m.condition_skip)
+        self.mask_decoder = MaskDecoder(
+            ch, m.num_kernels + 1 + m.generated_image, eps, 1 + m.condition_skip, m.generated_image
+        )
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -345,7 +352,8 @@ class Predictor(nn.Module):
         """x_t `[B, 3, H, W]` (+ condition `[B, 3, H, W]`, or `[B, 6, H, W]` with frames t and
         t + 1 when `condition_next`; action `[B, A]`) -> x_{t+1}.
 
-        Returns (prediction `[B, 3, H, W]`, new state, aux) with aux = {"masks" `[B, N+1, H, W]`,
+        Returns (prediction `[B, 3, H, W]`, new state, aux) with aux = {"masks" `[B, N+1, H, W]`
+        (N+2 with `generated_image`),
         "kernels" `[B, N, k, k]`, "latent" f_c `[B, 64w, H/8, W/8]`}; state None starts a sequence.
         """
         state, new_state = state or {}, {}
@@ -369,7 +377,9 @@ class Predictor(nn.Module):
         raw = self.cdna_fc(latent.flatten(1)).view(-1, self.num_kernels, k, k)
         kernels = normalize_kernels(raw)
         transformed = cdna_transform(frame, kernels)
-        masks, new_state["decoder"] = self.mask_decoder(latent, skips, state.get("decoder"))
+        masks, image, new_state["decoder"] = self.mask_decoder(latent, skips, state.get("decoder"))
+        if image is not None:  # the generated image is the last candidate (mask N + 1)
+            transformed = torch.cat([transformed, image[:, None]], dim=1)
         prediction = composite(frame, transformed, masks)
         return prediction, new_state, {"masks": masks, "kernels": kernels, "latent": latent}
 
