@@ -17,9 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from vtjax import attribution, checkpoint, data, distributed, evaluation, explain, prediction
-from vtjax import config as config_lib
-from vtjax import run as run_lib
+from vtjax import attribution, cli, distributed, evaluation, explain, prediction
 
 
 def parse_evaluate(argv: list[str]) -> argparse.Namespace:
@@ -69,6 +67,7 @@ def parse_predict(argv: list[str]) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+@cli.command
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     try:
@@ -79,31 +78,26 @@ def main(argv: list[str] | None = None) -> int:
         else:
             args = parse_evaluate(argv)
             distributed.initialize_from(args)  # before anything touches a JAX device
-            where = dict(split=args.split, occlude=args.occlude or None, out=args.out)
-            mesh = distributed.make_mesh(0)
-            evaluation.evaluate(args.workdir, **where, data_root=args.data, mesh=mesh)
-            if not distributed.is_single_process():
-                if distributed.is_main_process() and not args.no_attribution:
-                    print(
-                        attribution.SINGLE_PROCESS_ONLY.format(workdir=args.workdir),
-                        file=sys.stderr,
-                    )
-                return 0
-            if not args.no_attribution:
-                report = attribution.attribute(args.workdir, **where, data_root=args.data)
-                print(attribution.format_table(report))
-            if args.explain:
-                pictures = explain.explain(args.workdir, **where, data_root=args.data)
+            evaluators: list = [evaluation.Scores]
+            if distributed.is_single_process():
+                evaluators += [] if args.no_attribution else [attribution.Attribution]
+                evaluators += [explain.Explain] if args.explain else []
+            elif distributed.is_main_process() and not args.no_attribution:
+                print(attribution.SINGLE_PROCESS_ONLY.format(workdir=args.workdir), file=sys.stderr)
+            report = evaluation.evaluate(
+                args.workdir,
+                evaluators,
+                split=args.split,
+                occlude=args.occlude or None,
+                out=args.out,
+                data_root=args.data,
+                mesh=distributed.make_mesh(0),
+            )
+            if "attribution" in report:
+                print(attribution.format_table(report["attribution"]))
+            if "explain" in report:
+                pictures = report["explain"]["pictures"]
                 print(f"wrote {len(pictures)} explanation pictures to {pictures[0].parent}/")
-    except (
-        FileNotFoundError,
-        config_lib.ConfigError,
-        data.DataError,
-        run_lib.RunDirError,
-        checkpoint.CheckpointError,
-    ) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

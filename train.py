@@ -20,9 +20,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from vtjax import attribution, checkpoint, data, distributed, evaluation, lock, training
+from vtjax import attribution, cli, distributed, evaluation, training
 from vtjax import config as config_lib
-from vtjax import run as run_lib
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -56,6 +55,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+@cli.command
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
@@ -69,24 +69,15 @@ def main(argv: list[str] | None = None) -> int:
         if distributed.is_main_process():
             print(f"trained to step {result.step}; best validation MAE {best}")
         if not args.no_eval:
-            evaluation.evaluate(args.workdir, mesh=mesh)
+            evaluators: list = [evaluation.Scores]
             attribute = not args.no_attribution
             if attribute and distributed.is_single_process():
-                print(attribution.format_table(attribution.attribute(args.workdir)))
+                evaluators.append(attribution.Attribution)
             elif attribute and distributed.is_main_process():
                 print(attribution.SINGLE_PROCESS_ONLY.format(workdir=args.workdir), file=sys.stderr)
-    except (
-        config_lib.ConfigError,
-        run_lib.RunDirError,
-        data.DataError,
-        checkpoint.CheckpointError,
-        lock.LockError,
-    ) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except training.NonFiniteLoss as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+            report = evaluation.evaluate(args.workdir, evaluators, mesh=mesh)
+            if "attribution" in report:
+                print(attribution.format_table(report["attribution"]))
     finally:
         distributed.shutdown()
     return 0

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vtjax import attribution, config, model
+from vtjax import ablations, attribution, config, model, scores
 
 VARIANTS = ("model", "condition_zeroed", "condition_shuffled", "condition_other_trial")
 
@@ -33,9 +33,11 @@ def batch(seed=0, b=2, t=5, size=16):
 
 def scores_of(params, cfg, data):
     other = jnp.asarray(np.random.default_rng(9).random(data["tactile"].shape), jnp.float32)
-    return attribution.batch_attribution(
-        params, data, other, jax.random.key(1), config=cfg, context=1, variants=VARIANTS
+    batch = {**data, ablations.OTHER_CONDITION: other}
+    by_ablation, _ = scores.batch_scores(
+        params, batch, jax.random.key(1), config=cfg, context_frames=1, ablations=VARIANTS
     )
+    return by_ablation
 
 
 def test_a_model_blind_to_its_condition_shows_no_difference():
@@ -63,14 +65,14 @@ def test_a_model_that_sees_its_condition_shows_a_difference():
 
 def test_applicable_variants():
     cfg = tiny_config()
-    assert attribution.applicable(cfg) == attribution.VARIANTS
+    assert ablations.applicable(cfg) == ablations.ABLATIONS
     none = config.replace(cfg, model={"condition": "none", "use_action": False})
-    assert attribution.applicable(none) == ("model", "copy_last_frame")
+    assert ablations.applicable(none) == ("model", "copy_last_frame")
 
 
 def test_permute_time_permutes_each_sample():
     x = jnp.arange(2 * 6 * 3, dtype=jnp.float32).reshape(2, 6, 3, 1, 1)
-    y = np.asarray(attribution.permute_time(x, jax.random.key(0)))
+    y = np.asarray(ablations.permute_time(x, jax.random.key(0)))
     for b in range(2):
         rows = sorted(tuple(r.ravel()) for r in y[b])
         assert rows == sorted(tuple(r.ravel()) for r in np.asarray(x[b]))

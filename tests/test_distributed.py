@@ -331,7 +331,7 @@ def test_cli_flags_and_the_outcome_of_process_0_in_one_process():
     assert not distributed.initialize_from(parser.parse_args([]), environ={})
     with pytest.raises(ConfigError, match="--process-id I"):
         distributed.initialize_from(parser.parse_args(["--coordinator", "h:1"]), environ={})
-    assert distributed.on_main(lambda: 7, (ConfigError,)) == 7
+    assert distributed.on_main(lambda: 7) == 7
     assert distributed.largest(15) == 15 and distributed.largest(0) == 0
 
 

@@ -18,7 +18,7 @@ from _run_helpers import load_cli
 from PIL import Image
 from skimage.metrics import structural_similarity
 
-from vtjax import attribution, checkpoint, data, model, prediction, reports, scores
+from vtjax import ablations, checkpoint, data, model, prediction, reports, scores
 from vtjax import config as config_lib
 from vtjax import run as run_lib
 
@@ -96,7 +96,7 @@ def test_the_printed_table_compares_model_and_copy_last_frame(trained, capsys):
     table = printed[printed.index("attribution, test split") :].splitlines()
     assert "| MAE | minus model (95 % CI) | moving MAE | minus model (95 % CI) |" in table[1]
     rows = {line.split(" | ")[0].strip("| "): line for line in table[3:] if line.startswith("|")}
-    assert set(rows) == set(attribution.VARIANTS)
+    assert set(rows) == set(ablations.ABLATIONS)
     assert rows["condition_zeroed"].count("[") == 2  # an interval on MAE and on moving MAE
 
 
@@ -235,7 +235,7 @@ def test_attribution_is_written_next_to_metrics_and_scores_each_trial_directly(
     scored = json.loads((out / "attribution.json").read_text())
     names = run_meta["splits"]["test"]
     assert scored["trials"] == names and scored["split"] == "test"
-    assert set(scored["variants"]) == set(attribution.VARIANTS)
+    assert set(scored["variants"]) == set(ablations.ABLATIONS)
     mae, trials = direct_mae(trained, run_meta)
     assert scored["windows"] == [trials.count(n) for n in names]
     model_mae = scored["variants"]["model"]["mae"]
@@ -344,7 +344,7 @@ def test_region_scores_against_numpy_and_skimage():
 
 def test_shuffled_actions_permute_each_sequence_in_time():
     actions = jnp.arange(2 * 9 * 3, dtype=jnp.float32).reshape(2, 9, 3)
-    shuffled = np.asarray(scores.shuffle_actions(actions, jax.random.PRNGKey(0)))
+    shuffled = np.asarray(ablations.permute_time(actions, jax.random.PRNGKey(0)))
     for original, permuted in zip(np.asarray(actions), shuffled, strict=True):
         assert sorted(map(tuple, permuted)) == sorted(map(tuple, original))  # whole rows move
         assert not np.array_equal(permuted, original)
@@ -352,7 +352,7 @@ def test_shuffled_actions_permute_each_sequence_in_time():
 
 def test_copy_last_frame_repeats_the_last_context_frame():
     frames = jnp.arange(6, dtype=jnp.float32).reshape(1, 6, 1, 1, 1)
-    copied = np.asarray(scores.copy_last_frame(frames, context_frames=3)).ravel()
+    copied = np.asarray(ablations.copy_last_frame(frames, context_frames=3)).ravel()
     np.testing.assert_array_equal(copied, [0, 1, 2, 2, 2])  # predicts frames 1..5
 
 

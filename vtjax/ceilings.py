@@ -47,7 +47,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from vtjax import attribution, metrics, scores, stats
+from vtjax import ablations, attribution, cli, metrics, stats
 from vtjax import config as config_lib
 from vtjax import data as data_lib
 from vtjax import run as run_lib
@@ -476,7 +476,7 @@ def trial_scores(job: TrialJob, draw_source=None) -> tuple[dict, dict]:
         predicted = [oracle.predict(s, job.seq_len, job.context) for s in job.starts]
         out[name] = window_scores(np.stack([p for p, _ in predicted]), frames)
         ess[name] = [size for _, size in predicted]
-    out["copy_last_frame"] = window_scores(scores.copy_last_frame(frames, job.context), frames)
+    out["copy_last_frame"] = window_scores(ablations.copy_last_frame(frames, job.context), frames)
     return out, ess
 
 
@@ -504,7 +504,7 @@ def ceilings(
             "data.occlude=false."
         )
     if not 1 <= keep <= samples:
-        raise ValueError(f"keep={keep} must be in 1..samples={samples}")
+        raise CeilingError(f"keep={keep} must be in 1..samples={samples}: pass another --keep")
     target = config.model.target
     condition = next(s for s in SENSES if s != target)
     root = pathlib.Path(root) if root else run_lib.dataset_root(config)
@@ -676,23 +676,20 @@ def parse(argv: list[str]) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+@cli.command
 def main(argv: list[str] | None = None) -> int:
     args = parse(sys.argv[1:] if argv is None else argv)
     started = time.perf_counter()
-    try:
-        config = config_lib.load(args.config, args.set)
-        report = ceilings(
-            config,
-            split=args.split,
-            root=args.data,
-            samples=args.samples,
-            keep=args.keep,
-            seed=args.seed,
-            workers=args.workers,
-        )
-    except (data_lib.DataError, config_lib.ConfigError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    config = config_lib.load(args.config, args.set)
+    report = ceilings(
+        config,
+        split=args.split,
+        root=args.data,
+        samples=args.samples,
+        keep=args.keep,
+        seed=args.seed,
+        workers=args.workers,
+    )
     print(format_table(report))
     print(f"{time.perf_counter() - started:.1f} s")
     if args.out:

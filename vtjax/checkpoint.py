@@ -49,13 +49,19 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from vtjax.errors import VtjaxError
+
 KINDS = ("latest", "best")
 CHECKSUM_KEY = "checksum"
 SUPERSEDED = "superseded"
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(VtjaxError, RuntimeError):
     """A checkpoint that cannot be written or read back; the message names the path and the fix."""
+
+
+class MissingCheckpoint(CheckpointError, FileNotFoundError):
+    """A run directory holds no checkpoint (of the kind asked for)."""
 
 
 @dataclasses.dataclass
@@ -337,7 +343,7 @@ class Checkpoints:
     def _existing(self, kind: str, step: int | None) -> pathlib.Path:
         step = self.step(kind) if step is None else step
         if step is None or not self.path(kind, step).is_dir():
-            raise FileNotFoundError(f"no '{kind}' checkpoint in {self.root / kind}")
+            raise MissingCheckpoint(f"no '{kind}' checkpoint in {self.root / kind}")
         return self.path(kind, step)
 
     def _read(self, path: pathlib.Path, like: Any) -> tuple[Any, dict]:

@@ -17,6 +17,8 @@ import types
 import typing
 from typing import Any
 
+from vtjax.errors import VtjaxError
+
 MODALITIES = ("vision", "tactile")
 CONDITIONS = ("none", *MODALITIES)
 FUSIONS = ("concat", "conv", "convlstm_cbam")
@@ -27,7 +29,7 @@ COMPUTE_DTYPES = ("float32", "bfloat16")
 LOSS_REGIONS = ("moving", "box")
 
 
-class ConfigError(ValueError):
+class ConfigError(VtjaxError, ValueError):
     """A config file, key or value is invalid; the message says which and what is valid."""
 
 

@@ -28,9 +28,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
+from vtjax import cli, predictor
 from vtjax import config as config_lib
-from vtjax import predictor
 from vtjax.config import Config
+from vtjax.errors import VtjaxError
 
 CONV = "conv"  # kernel [kh, kw, I, O] <-> weight [O, I, kh, kw]; bias <-> bias
 CONV_T = "conv_transpose"  # kernel [kh, kw, I, O] <-> ConvTranspose2d weight [I, O, kh, kw]
@@ -85,7 +86,11 @@ LEAVES = {
 }
 
 
-class KeyMismatchError(ValueError):
+class ConversionError(VtjaxError, ValueError):
+    """A file that cannot be converted; the message names it and the fix."""
+
+
+class KeyMismatchError(ConversionError):
     """The parameters do not fit the config's model; lists every missing, unexpected and
     wrongly shaped key."""
 
@@ -282,12 +287,14 @@ def read_torch_checkpoint(path: str | pathlib.Path) -> tuple[dict, dict]:
     """(state_dict, extras) of a `.pt` file; extras may hold "config", "action_stats", "step"."""
     import torch
 
+    if not pathlib.Path(path).is_file():
+        raise ConversionError(f"{path}: no such file; pass the .pt file to convert")
     loaded = torch.load(path, map_location="cpu", weights_only=True)
     if isinstance(loaded, dict) and isinstance(loaded.get("state_dict"), dict):
         return loaded["state_dict"], {k: v for k, v in loaded.items() if k != "state_dict"}
     if isinstance(loaded, dict) and all(hasattr(v, "detach") for v in loaded.values()):
         return loaded, {}
-    raise ValueError(
+    raise ConversionError(
         f"{path}: expected a state_dict, or a dict with a 'state_dict' entry; got a "
         f"{type(loaded).__name__}"
     )
@@ -393,24 +400,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+@cli.command
 def main(argv: list[str] | None = None) -> int:
-    from vtjax import checkpoint, data, lock
-    from vtjax import run as run_lib
-
     args = parse(sys.argv[1:] if argv is None else argv)
-    try:
-        (from_torch if args.command == "from-torch" else to_torch)(args)
-    # KeyMismatchError and ConfigError are ValueErrors.
-    except (
-        FileNotFoundError,
-        ValueError,
-        data.DataError,
-        run_lib.RunDirError,
-        checkpoint.CheckpointError,
-        lock.LockError,
-    ) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    (from_torch if args.command == "from-torch" else to_torch)(args)
     return 0
 
 

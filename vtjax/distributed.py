@@ -25,6 +25,7 @@ task per GPU). Otherwise the run is one process and nothing is initialised.
 from __future__ import annotations
 
 import argparse
+import importlib
 import math
 import os
 from collections.abc import Callable, Mapping
@@ -36,6 +37,7 @@ from jax.sharding import AxisType, Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from vtjax.config import ConfigError
+from vtjax.errors import VtjaxError
 
 AXIS = "data"
 ENV_COORDINATOR = "VTJAX_COORDINATOR"
@@ -168,12 +170,12 @@ def is_main_process() -> bool:
     return jax.process_index() == 0
 
 
-def on_main(fn: Callable[[], Any], errors: tuple[type[Exception], ...]) -> Any:
+def on_main(fn: Callable[[], Any]) -> Any:
     """Runs `fn()` on process 0 alone (the workdir lock and the files only it writes) and
     returns its result there (None elsewhere). Every process then stops with what process 0
-    raised: an error of a type in `errors` with the same type and message, any other as a
-    RuntimeError quoting it, so a refused multi-host run ends everywhere with one message
-    instead of leaving the other processes waiting in their first collective."""
+    raised: a `VtjaxError` with the same type and message, any other as a RuntimeError quoting
+    it, so a refused multi-host run ends everywhere with one message instead of leaving the
+    other processes waiting in their first collective."""
     if jax.process_count() == 1:
         return fn()
     result, failure = None, None
@@ -182,12 +184,14 @@ def on_main(fn: Callable[[], Any], errors: tuple[type[Exception], ...]) -> Any:
             result = fn()
         except Exception as error:  # shared with the other processes below, then re-raised
             failure = error
-    kind = 0
-    if failure is not None:
-        matches = [i for i, cls in enumerate(errors) if isinstance(failure, cls)]
-        kind = matches[0] + 1 if matches else len(errors) + 1
+    kind, said = 0, ""
+    if isinstance(failure, VtjaxError):
+        # The class travels by name; every process runs the same code.
+        kind, said = 1, f"{type(failure).__module__}:{type(failure).__qualname__}\n{failure}"
+    elif failure is not None:
+        kind, said = 2, str(failure)
     text = np.zeros(_MESSAGE_BYTES, np.uint8)
-    encoded = np.frombuffer(str(failure or "").encode()[:_MESSAGE_BYTES], np.uint8)
+    encoded = np.frombuffer(said.encode()[:_MESSAGE_BYTES], np.uint8)
     text[: len(encoded)] = encoded
     from jax.experimental import multihost_utils
 
@@ -198,9 +202,27 @@ def on_main(fn: Callable[[], Any], errors: tuple[type[Exception], ...]) -> Any:
     if kind == 0:
         return result
     message = bytes(shared["text"]).rstrip(b"\0").decode(errors="replace")
-    if kind <= len(errors):
-        raise errors[kind - 1](message)
+    if kind == 1:
+        name, message = message.split("\n", 1)
+        module, qualname = name.split(":")
+        raise _user_error(module, qualname, message)
     raise RuntimeError(f"process 0 failed: {message}")
+
+
+def _user_error(module: str, qualname: str, message: str) -> VtjaxError:
+    """The VtjaxError `module:qualname` that process 0 raised, made from its message: the class
+    itself, else its nearest base that takes a message alone (`LockHeld` also takes a holder)."""
+    found: Any = importlib.import_module(module)
+    for part in qualname.split("."):
+        found = getattr(found, part, None)
+    bases = found.__mro__ if isinstance(found, type) else ()
+    for cls in (*bases, VtjaxError):
+        if issubclass(cls, VtjaxError):
+            try:
+                return cls(message)
+            except TypeError:
+                continue
+    return VtjaxError(message)
 
 
 def from_main(make: Callable[[], Any], shapes: Callable[[], Any]) -> Any:

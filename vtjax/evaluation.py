@@ -1,27 +1,34 @@
-"""The evaluation protocol (docs/model.md, "Evaluation"): every window of the split is rolled
+"""The evaluation of a run: its best checkpoint and one split opened once, one pass that
+rolls out and scores every window once per ablation, and a list of evaluators that each make
+their part of the report from it (`Evaluator`; docs/architecture.md): `Scores` here,
+`vtjax.attribution.Attribution`, `vtjax.explain.Explain`.
+
+The evaluation protocol (docs/model.md, "Evaluation"): every window of the split is rolled
 out with only its first `eval.context_frames` frames (1 by default, as in the paper) given as
 ground truth; the other frames are the model's own predictions. Each predicted step k = 1..T-1
 is scored with MAE, the moving-region MAE, SSIM and PSNR (`vtjax.metrics`), averaged over
 windows, and the per-step values are averaged again for the means; the baselines of
-`vtjax.scores` are scored on the same windows.
+`vtjax.ablations` are scored on the same windows.
 
-`evaluate()` restores the best checkpoint of a run and writes `DIR/eval/` (or
-`DIR/eval-<split>[-occluded]/`): metrics.json, per_step.csv, per_step.png, samples.png and one
-GIF per shown sample (`vtjax.reports`), and TensorBoard events of the scores and samples under
-`DIR/tensorboard/` when `train.tensorboard` asks for them (`vtjax.tensorboard`). On a device
-mesh (`vtjax.distributed`) every process of the run scores the windows together and process 0
-alone writes and prints the report.
+`evaluate()` restores the best checkpoint of a run and, with the `Scores` evaluator, writes
+`DIR/eval/` (or `DIR/eval-<split>[-occluded]/`): metrics.json, per_step.csv, per_step.png,
+samples.png and one GIF per shown sample (`vtjax.reports`), and TensorBoard events of the
+scores and samples under `DIR/tensorboard/` when `train.tensorboard` asks for them
+(`vtjax.tensorboard`). On a device mesh (`vtjax.distributed`) every process of the run scores
+the windows together and process 0 alone writes and prints the report.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import pathlib
-from typing import Any
+from collections.abc import Sequence
+from typing import Any, Protocol
 
 import numpy as np
 from jax.sharding import Mesh
 
+from vtjax import ablations as ablations_lib
 from vtjax import config as config_lib
 from vtjax import data, distributed, reports, scores, tensorboard
 from vtjax import run as run_lib
@@ -63,6 +70,7 @@ class OpenedSplit:
     names: list[str]
     run_data: run_lib.RunData
     destination: pathlib.Path  # the evaluation folder, checked writable
+    workdir: pathlib.Path
 
 
 def open_split(
@@ -94,69 +102,112 @@ def open_split(
         f"python evaluate.py --workdir {workdir} --data PATH",
     )
     destination = pathlib.Path(out or output_dir(workdir, trained, split, occlude))
-    distributed.on_main(lambda: run_lib.writable(destination, "--out"), run_lib.USER_ERRORS)
-    return OpenedSplit(params, config, meta, kind, split, list(names), run_data, destination)
+    distributed.on_main(lambda: run_lib.writable(destination, "--out"))
+    return OpenedSplit(
+        params, config, meta, kind, split, list(names), run_data, destination, workdir
+    )
+
+
+class Evaluator(Protocol):
+    """One part of an evaluation (docs/architecture.md): made by `from_config(config)` from the
+    trained run's config; `run(opened, scored)` reads the opened run and the scores of the one
+    pass over its split (`scores.ScoredSplit`, holding every ablation in `ablations`), writes
+    its files under `opened.destination` and returns its part of the report."""
+
+    name: str
+    ablations: tuple[str, ...]
+
+    @classmethod
+    def from_config(cls, config: Config) -> Evaluator: ...
+
+    def run(self, opened: OpenedSplit, scored: scores.ScoredSplit) -> dict: ...
+
+
+class Scores:
+    """The evaluator of metrics.json and its report (module doc): the model and its baselines,
+    per step, averaged over the windows of the split."""
+
+    name = "scores"
+    ablations = ablations_lib.BASELINES
+
+    @classmethod
+    def from_config(cls, config: Config):
+        return cls()
+
+    def run(self, opened: OpenedSplit, scored: scores.ScoredSplit) -> dict:
+        config, destination = opened.config, opened.destination
+        results = scored.means(self.ablations)
+        report = {
+            **{name: results[name] for name in self.ablations},
+            "definitions": {**scores.DEFINITIONS, "context_frames": config.eval.context_frames},
+            "split": opened.split,
+            "trials": list(opened.names),
+            "windows": scored.windows,
+            "steps": config.data.seq_len - 1,
+            "checkpoint": {"kind": opened.kind, "step": opened.meta["step"]},
+            "occluded": config.data.occlude,
+            "target": config.model.target,
+            "config": config.name,
+        }
+
+        def write() -> None:
+            try:
+                with run_lib.replacing(destination) as staging:
+                    reports.write_report(staging, report, scored.samples, config)
+                if destination.resolve().parent == opened.workdir.resolve():
+                    # Only folders of the run itself: an --out elsewhere may share a folder
+                    # name with another protocol's and would mix their scores under one tag.
+                    tensorboard.write_evaluation(
+                        opened.workdir, config, report, scored.samples, destination.name
+                    )
+            except OSError as err:
+                raise run_lib.write_error(
+                    destination, err, "Free space or pass another --out."
+                ) from None
+            print(reports.format_table(report))
+            print(f"wrote {destination}/")
+
+        distributed.on_main(write)
+        return report
 
 
 def evaluate(
     workdir: str | pathlib.Path,
+    evaluators: Sequence[type[Evaluator]] = (Scores,),
     *,
     split: str | None = None,
     occlude: bool | None = None,
     out: str | pathlib.Path | None = None,
     data_root: str | pathlib.Path | None = None,
     mesh: Mesh | None = None,
-) -> dict:
-    """Scores the best checkpoint of a run on a split and writes the report. `data_root` is
-    where the run's dataset is now, when it moved since training. With a `mesh`, every process
-    of the run must call this; the windows are scored through the mesh (None: on the default
-    device). Returns the contents of metrics.json (on every process)."""
+) -> dict[str, dict]:
+    """Evaluates the best checkpoint of a run on a split: opens the run once (`open_split`),
+    rolls out and scores every batch once per ablation that any of `evaluators` reads
+    (`scores.score_split`), then runs each evaluator in order (the first may replace the
+    evaluation folder; `Scores` does). `data_root` is where the run's dataset is now, when it
+    moved since training. With a `mesh`, every process of the run must call this; the windows
+    are scored through the mesh (None: on the default device). Returns `{evaluator name: its
+    part}` (on every process)."""
     opened = open_split(
         workdir, split=split, occlude=occlude, out=out, data_root=data_root, mesh=mesh
     )
-    config, meta, split, destination = opened.config, opened.meta, opened.split, opened.destination
-    names, run_data, params, kind = opened.names, opened.run_data, opened.params, opened.kind
-    iterator = run_lib.split_iterator(config, run_data, split)
-    results, windows, samples = scores.score_split(
-        params,
-        config,
-        iter(iterator),
-        context_frames=config.eval.context_frames,
-        shown=choose_samples(iterator.windows, config.eval.num_samples),
-        trial_names=iterator.trial_names,
-        total=len(iterator),
-        label=f"eval {split}",
-        mesh=mesh,
-    )
-    report = {
-        **{method: results[method] for method in scores.METHODS},
-        "definitions": {**scores.DEFINITIONS, "context_frames": config.eval.context_frames},
-        "split": split,
-        "trials": list(names),
-        "windows": windows,
-        "steps": config.data.seq_len - 1,
-        "checkpoint": {"kind": kind, "step": meta["step"]},
-        "occluded": config.data.occlude,
-        "target": config.model.target,
-        "config": config.name,
-    }
-
-    def write() -> None:
-        try:
-            with run_lib.replacing(destination) as staging:
-                reports.write_report(staging, report, samples, config)
-            if destination.resolve().parent == pathlib.Path(workdir).resolve():
-                # Only folders of the run itself: an --out elsewhere may share a folder name
-                # with another protocol's and would mix their scores under one tag.
-                tensorboard.write_evaluation(
-                    pathlib.Path(workdir), config, report, samples, destination.name
-                )
-        except OSError as err:
-            raise run_lib.write_error(
-                destination, err, "Free space or pass another --out."
-            ) from None
-        print(reports.format_table(report))
-        print(f"wrote {destination}/")
-
-    distributed.on_main(write, run_lib.USER_ERRORS)
-    return report
+    config = opened.config
+    made = [evaluator.from_config(config) for evaluator in evaluators]
+    wanted = {name for evaluator in made for name in evaluator.ablations}
+    scored = scores.ScoredSplit([], 0, [])
+    if wanted:
+        iterator = run_lib.split_iterator(config, opened.run_data, opened.split)
+        scored = scores.score_split(
+            opened.params,
+            config,
+            iter(iterator),
+            context_frames=config.eval.context_frames,
+            ablations=tuple(name for name in ablations_lib.ABLATIONS if name in wanted | {"model"}),
+            trials=iterator.trials,
+            shown=choose_samples(iterator.windows, config.eval.num_samples),
+            trial_names=iterator.trial_names,
+            total=len(iterator),
+            label=f"eval {opened.split}",
+            mesh=mesh,
+        )
+    return {evaluator.name: evaluator.run(opened, scored) for evaluator in made}

@@ -1,9 +1,10 @@
 """Pictures that explain single predictions: what the CDNA head did at every step.
 
-`explain()` rolls out the shown windows of a split (the `eval.num_samples` windows of
-samples.png, `vtjax.evaluation.choose_samples`) with the evaluation protocol and `return_aux`,
-and writes one PNG per window to `EVAL_DIR/explain/sample<i>_<trial>_<start>.png`: one column
-per predicted frame t+1 = 1..T-1, and the rows
+The `Explain` evaluator (`vtjax.evaluation`) rolls out the shown windows of a split (the
+`eval.num_samples` windows of samples.png, `vtjax.evaluation.choose_samples`) with the
+evaluation protocol and `return_aux`, and writes one PNG per window to
+`EVAL_DIR/explain/sample<i>_<trial>_<start>.png`: one column per predicted frame t+1 = 1..T-1,
+and the rows
 
 - `truth`, `prediction`: x_{t+1} and the model's x̂_{t+1};
 - `mask 0 (x_t)`: the weight of the input frame x_t in the composite, and `mask n` (n = 1..N):
@@ -202,26 +203,29 @@ def write_pictures(folder: pathlib.Path, samples: list[dict]) -> list[pathlib.Pa
     return paths
 
 
-def explain(
-    workdir: str | pathlib.Path,
-    *,
-    split: str | None = None,
-    occlude: bool | None = None,
-    out: str | pathlib.Path | None = None,
-    data_root: str | pathlib.Path | None = None,
-) -> list[pathlib.Path]:
-    """Writes the pictures of the shown windows of a split to `<evaluation folder>/explain/`
-    (the folder `vtjax.evaluation.evaluate` writes, or `out`); returns their paths."""
-    opened = evaluation.open_split(
-        workdir, split=split, occlude=occlude, out=out, data_root=data_root
-    )
-    iterator = run_lib.split_iterator(opened.config, opened.run_data, opened.split, batch_size=1)
-    windows = evaluation.choose_samples(iterator.windows, opened.config.eval.num_samples)
-    samples = shown_samples(opened.params, opened.config, iterator, windows, iterator.trial_names)
-    folder = opened.destination / "explain"
-    try:
-        with run_lib.replacing(folder) as staging:
-            names = [path.name for path in write_pictures(staging, samples)]
-    except OSError as err:
-        raise run_lib.write_error(folder, err, "Free space or pass another --out.") from None
-    return [folder / name for name in names]
+class Explain:
+    """The evaluator of the explanation pictures: `<evaluation folder>/explain/`; its part of
+    the report is `{"pictures": [paths]}`."""
+
+    name = "explain"
+    ablations = ()  # its own rollout of the shown windows, with aux
+
+    @classmethod
+    def from_config(cls, config):
+        return cls()
+
+    def run(self, opened, scored) -> dict:
+        iterator = run_lib.split_iterator(
+            opened.config, opened.run_data, opened.split, batch_size=1
+        )
+        windows = evaluation.choose_samples(iterator.windows, opened.config.eval.num_samples)
+        samples = shown_samples(
+            opened.params, opened.config, iterator, windows, iterator.trial_names
+        )
+        folder = opened.destination / "explain"
+        try:
+            with run_lib.replacing(folder) as staging:
+                names = [path.name for path in write_pictures(staging, samples)]
+        except OSError as err:
+            raise run_lib.write_error(folder, err, "Free space or pass another --out.") from None
+        return {"pictures": [folder / name for name in names]}

@@ -40,13 +40,15 @@ import sys
 import threading
 from collections.abc import Iterator
 
+from vtjax.errors import VtjaxError
+
 LOCK_FILE = ".vtjax.lock"
 # Bound on how often acquire retries when the lock file is replaced under it (by a releasing
 # holder or a takeover in another process).
 _ATTEMPTS = 20
 
 
-class LockError(RuntimeError):
+class LockError(VtjaxError, RuntimeError):
     """The workdir is held by another process, or its lock file cannot be made; the message
     names the holder (pid, host, start) and what to do."""
 

@@ -10,8 +10,9 @@ import pathlib
 
 import numpy as np
 
+from vtjax import metric_registry
+from vtjax.ablations import BASELINES
 from vtjax.config import Config
-from vtjax.scores import METHODS, REGION_COLUMNS
 
 
 def write_report(out: pathlib.Path, report: dict, samples: list[dict], config: Config) -> None:
@@ -30,7 +31,7 @@ def write_report(out: pathlib.Path, report: dict, samples: list[dict], config: C
 def write_csv(path: pathlib.Path, report: dict) -> None:
     columns = [
         (method, name)
-        for method in METHODS
+        for method in BASELINES
         for name in report[method]
         if not name.endswith("_mean")
     ]
@@ -81,31 +82,38 @@ def verdict(report: dict) -> str:
 
 
 def format_table(report: dict) -> str:
-    """The summary printed at the end of `evaluate.py` (and `train.py`)."""
+    """The summary printed at the end of `evaluate.py` (and `train.py`): per method, the means
+    of the whole-frame scores of `vtjax.metric_registry`, and with occlusion those inside and
+    outside the box."""
     lines = [
         f"{report['split']} split: {report['windows']} windows of {report['steps']} predicted "
         f"steps, context {report['definitions']['context_frames']}, checkpoint "
         f"{report['checkpoint']['kind']} (step {report['checkpoint']['step']})"
         + (", occluded" if report["occluded"] else ""),
-        f"{'':18}{'MAE':>9}{'moving MAE':>12}{'SSIM':>9}{'PSNR':>9}",
     ]
-    for method in METHODS:
-        values = report[method]
-        lines.append(
-            f"{method:18}{values['mae_mean']:9.4f}{_cell(values['mae_moving_mean'], 12)}"
-            f"{values['ssim_mean']:9.4f}{values['psnr_mean']:9.2f}"
-        )
+    tables = [("", metric_registry.WHOLE_FRAME)]
     if "mae_inside_mean" in report["model"]:
-        lines.append(f"{'occluded box':18}{'MAE in':>9}{'MAE out':>9}{'SSIM in':>9}{'SSIM out':>9}")
-        for method in METHODS:
-            values = [report[method][f"{n}_mean"] for n in REGION_COLUMNS]
-            lines.append(f"{method:18}" + "".join(_cell(v) for v in values))
+        tables.append(("occluded box", metric_registry.REGIONS))
+    for title, metrics in tables:
+        columns = [metric for metric in metrics if metric.in_table]
+        lines.append(f"{title:18}" + "".join(f"{m.label:>{_width(m)}}" for m in columns))
+        for method in BASELINES:
+            values = report[method]
+            lines.append(
+                f"{method:18}" + "".join(_cell(values[f"{m.name}_mean"], m) for m in columns)
+            )
     lines.append(verdict(report))
     return "\n".join(lines)
 
 
-def _cell(value: float | None, width: int = 9) -> str:
-    return f"{'n/a':>{width}}" if value is None else f"{value:{width}.4f}"
+def _width(metric: metric_registry.Metric) -> int:
+    """A column of at least 9 characters, 2 more than a label longer than 7."""
+    return max(9, len(metric.label) + 2)
+
+
+def _cell(value: float | None, metric: metric_registry.Metric) -> str:
+    width = _width(metric)
+    return f"{'n/a':>{width}}" if value is None else f"{value:{width}.{metric.digits}f}"
 
 
 def plot_per_step(path: pathlib.Path, report: dict) -> None:
@@ -125,7 +133,7 @@ def plot_per_step(path: pathlib.Path, report: dict) -> None:
     panels = (("mae", "MAE ↓"), ("mae_moving", "moving-region MAE ↓"), ("ssim", "SSIM ↑"))
     fig, axes = plt.subplots(1, len(panels), figsize=(14, 3.6))
     for ax, (name, label) in zip(axes, panels, strict=True):
-        for method in METHODS:
+        for method in BASELINES:
             values = [np.nan if v is None else v for v in report[method][name]]
             ax.plot(steps, values, label=method, **styles[method])
         ax.set_xlabel("predicted time step")

@@ -49,21 +49,12 @@ from vtjax import checkpoint, compiler, data, distributed, lock, predictor
 from vtjax import config as config_lib
 from vtjax import state as state_lib
 from vtjax.config import Config
+from vtjax.errors import VtjaxError
 
 
-class RunDirError(RuntimeError):
+class RunDirError(VtjaxError, RuntimeError):
     """A run directory or output folder cannot be used as asked; the message says why and what
     to do."""
-
-
-# What process 0 may refuse a run with, passed on to the others by `distributed.on_main`.
-USER_ERRORS = (
-    RunDirError,
-    lock.LockError,
-    config_lib.ConfigError,
-    data.DataError,
-    checkpoint.CheckpointError,
-)
 
 
 # --------------------------------------------------------------------------------------------
@@ -527,7 +518,7 @@ def open_run(
             check_workdir(workdir, config)
             writable(workdir, "--workdir")
 
-        distributed.on_main(claim, USER_ERRORS)
+        distributed.on_main(claim)
         checkpoints = stack.enter_context(checkpoint.Checkpoints(workdir, config.train.max_to_keep))
         like = distributed.replicated_shapes(state_lib.abstract_state(config), mesh)
         restored = checkpoints.restore_intact(like)
@@ -563,7 +554,7 @@ def open_run(
                 ) from None
             return MetricsLog(metrics, keep)
 
-        log = distributed.on_main(record, USER_ERRORS) or MetricsLog(metrics, keep, enabled=False)
+        log = distributed.on_main(record) or MetricsLog(metrics, keep, enabled=False)
         stack.callback(log.close)
         yield Run(config, workdir, mesh, run_data, checkpoints, restored, train, validation, log)
 
@@ -577,7 +568,7 @@ def restore_best(
     workdir = pathlib.Path(workdir)
     config_file = workdir / "config.json"
     if not _has_checkpoint(workdir) or not config_file.is_file():
-        raise FileNotFoundError(
+        raise checkpoint.MissingCheckpoint(
             f"{workdir} holds no trained run (no checkpoint or no config.json): train first "
             f"with python train.py --config configs/NAME --workdir {workdir}"
         )
@@ -598,4 +589,4 @@ def restore_best(
                 return restored.state.params, config, restored.meta, restored.kind
     if errors:
         raise checkpoint.CheckpointError("\n".join(errors))
-    raise FileNotFoundError(f"{workdir} holds no {' or '.join(kinds)} checkpoint")
+    raise checkpoint.MissingCheckpoint(f"{workdir} holds no {' or '.join(kinds)} checkpoint")

@@ -1,19 +1,17 @@
-"""Scores and baselines: MAE, moving-region MAE, SSIM and PSNR of every predicted step, for
-the model and the baselines it is compared with, averaged over the windows of a split.
+"""Scores: MAE, moving-region MAE, SSIM and PSNR (`vtjax.metric_registry`) of every predicted
+step of every window of a split, for each ablation of `vtjax.ablations` (the model and its
+baselines `copy_last_frame` and `shuffled_action`, and the ablated inputs of the attribution).
 
-Two baselines are scored on the same windows as the model:
-
-- `copy_last_frame`: x_hat_k = the last ground-truth input frame as the model sees it,
-  x_{min(k-1, c-1)} for c context frames (x_0 for the default c = 1; occluded when the inputs
-  are);
-- `shuffled_action`: the same model and parameters, with each window's action sequence randomly
-  permuted in time (seed `eval.seed`), so the actions no longer describe the motion.
+`score_split` is the one pass over a split: each batch is rolled out once per ablation and
+scored; the evaluators (`vtjax.evaluation`) then average what they read, per step over windows
+(`ScoredSplit.means`, metrics.json) or per trial (`vtjax.attribution`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import jax
@@ -21,15 +19,14 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 
-from vtjax import compiler, distributed, metrics, model, rollout, train_step
+from vtjax import ablations as ablations_lib
+from vtjax import compiler, distributed, metrics, rollout, train_step
 from vtjax import state as state_lib
+from vtjax.ablations import OTHER_CONDITION
 from vtjax.config import Config
 from vtjax.progress import Progress
 
-METHODS = ("model", "copy_last_frame", "shuffled_action")
-SCORES = ("mae", "mae_moving", "ssim", "psnr")
-REGION_COLUMNS = ("mae_inside", "mae_outside", "ssim_inside", "ssim_outside")
-MODEL_KEYS = ("vision", "tactile", "action", "vision_input", "occlusion_mask")
+MODEL_KEYS = ("vision", "tactile", "action", "vision_input", "occlusion_mask", OTHER_CONDITION)
 
 DEFINITIONS = {
     **metrics.DEFINITIONS,
@@ -38,10 +35,8 @@ DEFINITIONS = {
     "per_step": "mean over all windows of the split of the per-frame score at that step (for "
     "mae_moving, over the windows with a moving pixel)",
     "mean": "mean of the per-step values (every step weighs the same)",
-    "copy_last_frame": "x_hat_k = the last ground-truth input frame x_{min(k-1, c-1)} for c "
-    "context frames (x_0 when c = 1), as the model sees it (occluded when the inputs are)",
-    "shuffled_action": "the same model with each window's action sequence randomly permuted in "
-    "time (seed eval.seed); equals the model when model.use_action is false",
+    "copy_last_frame": ablations_lib.DEFINITIONS["copy_last_frame"],
+    "shuffled_action": ablations_lib.DEFINITIONS["shuffled_action"],
     "inside/outside": "with occlusion: MAE and PSNR over the pixels inside (outside) the "
     "occluded box of each predicted frame, SSIM averaged over the SSIM-map positions whose "
     "window centre is inside (outside); frames with an empty region are left out",
@@ -49,20 +44,7 @@ DEFINITIONS = {
 
 
 # --------------------------------------------------------------------------------------------
-# Baselines and per-batch scores (pure functions, jitted below)
-
-
-def copy_last_frame(target: jax.Array, context_frames: int) -> jax.Array:
-    """The copy-last-frame prediction: `[B, T, H, W, C]` → `[B, T-1, H, W, C]`."""
-    last_input = np.minimum(np.arange(target.shape[1] - 1), context_frames - 1)
-    return target[:, last_input]
-
-
-def shuffle_actions(action: jax.Array, key: jax.Array) -> jax.Array:
-    """Each sample's actions `[B, T, A]` permuted along time by its own random permutation."""
-    b, t = action.shape[:2]
-    order = jax.vmap(lambda k: jax.random.permutation(k, t))(jax.random.split(key, b))
-    return jnp.take_along_axis(action, order[:, :, None], axis=1)
+# Per-batch scores (pure functions, jitted below)
 
 
 def frame_scores(prediction: jax.Array, target: jax.Array) -> dict[str, jax.Array]:
@@ -119,44 +101,37 @@ def region_scores(prediction, target, mask) -> dict[str, jax.Array]:
 
 
 def batch_scores(
-    params, batch: dict, key, *, config: Config, context_frames: int, methods: tuple[str, ...]
+    params, batch: dict, key, *, config: Config, context_frames: int, ablations: tuple[str, ...]
 ):
-    """Scores of `methods` on one batch: `({method: {score: [B, T-1]}}, model predictions)`,
-    with `<score>_n` weights where a region may be empty (`moving_scores`, `region_scores`).
+    """Scores of `ablations` on one batch: `({ablation: {score: [B, T-1]}}, the model's
+    predictions)`, with `<score>_n` weights where a region may be empty (`moving_scores`,
+    `region_scores`); "model" must be among `ablations`.
 
     The moving mask comes from the clean target frames, also under occlusion. With an
     "occlusion_mask" in the batch (and vision as the target), also inside/outside scores.
     """
     frames = batch[config.model.target]
     truth = frames[:, 1:]
-    seen, _ = rollout.model_inputs(config, batch)  # the target frames as the model sees them
-    predictions = model.rollout(params, config, batch, context_frames=context_frames)
-    candidates = {"model": lambda: predictions}
-    candidates["copy_last_frame"] = lambda: copy_last_frame(seen, context_frames)
-    candidates["shuffled_action"] = lambda: model.rollout(
-        params,
-        config,
-        {**batch, "action": shuffle_actions(batch["action"], key)},
-        context_frames=context_frames,
+    predictions = ablations_lib.predictions(
+        params, config, batch, key, context_frames=context_frames, ablations=ablations
     )
     regions = "occlusion_mask" in batch and config.model.target == "vision"
     scores = {}
-    for method in methods:
-        prediction = candidates[method]()
-        scores[method] = {**frame_scores(prediction, truth), **moving_scores(prediction, frames)}
+    for name, prediction in predictions.items():
+        scores[name] = {**frame_scores(prediction, truth), **moving_scores(prediction, frames)}
         if regions:
-            scores[method].update(region_scores(prediction, truth, batch["occlusion_mask"][:, 1:]))
-    return scores, predictions
+            scores[name].update(region_scores(prediction, truth, batch["occlusion_mask"][:, 1:]))
+    return scores, predictions["model"]
 
 
 @functools.cache
 def _jitted_batch_scores(
-    config: Config, context_frames: int, methods: tuple[str, ...], mesh: Mesh | None
+    config: Config, context_frames: int, ablations: tuple[str, ...], mesh: Mesh | None
 ):
     """`batch_scores` jitted; on a mesh, the batch and the predictions are split over `data`
     and the per-window scores (small) come back replicated, so every process reads them all."""
     fn = functools.partial(
-        batch_scores, config=config, context_frames=context_frames, methods=methods
+        batch_scores, config=config, context_frames=context_frames, ablations=ablations
     )
     if mesh is None:
         return compiler.jit(fn)
@@ -229,38 +204,65 @@ def summarise(per_step: dict[str, dict[str, list]]) -> dict[str, dict[str, Any]]
     return out
 
 
+@dataclasses.dataclass
+class BatchScores:
+    """The per-window scores of one batch: `scores` `{ablation: {score: [B, T-1]}}` (numpy,
+    with `_n` weights), `weights` `[B]` (0 for padding) and `trial` `[B]` indices."""
+
+    scores: dict
+    weights: np.ndarray
+    trial: np.ndarray
+
+
+@dataclasses.dataclass
+class ScoredSplit:
+    """What the one pass over a split computed: every batch's scores, in iteration order, the
+    number of windows and the shown samples (`score_split`)."""
+
+    batches: list[BatchScores]
+    windows: int
+    samples: list[dict]
+
+    def means(self, ablations: Sequence[str]) -> dict[str, dict[str, Any]]:
+        """`{ablation: {score: [per step], score_mean: float}}`: means over the windows."""
+        accumulator = Accumulator()
+        for batch in self.batches:
+            accumulator.add({name: batch.scores[name] for name in ablations}, batch.weights)
+        return summarise(accumulator.per_step())
+
+
 def score_split(
     params,
     config: Config,
     batches: Iterable[dict],
     *,
     context_frames: int,
-    methods: tuple[str, ...] = METHODS,
+    ablations: tuple[str, ...] = ablations_lib.BASELINES,
+    trials: list | None = None,
     shown: Iterable[int] = (),
     trial_names: list[str] | None = None,
     total: int | None = None,
     label: str = "eval",
     mesh: Mesh | None = None,
-) -> tuple[dict, int, list[dict]]:
-    """Rolls out every batch and averages the scores per step.
+) -> ScoredSplit:
+    """Rolls out every batch once per ablation of `ablations` (which include "model") and
+    scores every window; `trials` are the split's trials, which condition_other_trial reads.
 
-    Returns (`{method: {score: [per step], score_mean: float}}`, number of windows, shown
-    samples). `shown` are window indices in iteration order; each shown sample is a dict with
-    "trial" (a name from `trial_names`), "start", "truth" `[T, H, W, C]` and "prediction"
-    `[T-1, H, W, C]` (numpy), and for a model with a condition sense "condition" `[T, H, W, C]`:
-    its frames as the model received them (occluded vision where the inputs are).
+    `shown` are window indices in iteration order; each shown sample is a dict with "trial" (a
+    name from `trial_names`), "start", "truth" `[T, H, W, C]` and "prediction" `[T-1, H, W, C]`
+    (numpy, the model's), and for a model with a condition sense "condition" `[T, H, W, C]`: its
+    frames as the model received them (occluded vision where the inputs are).
 
     On a `mesh` (`params` replicated on it) every process iterates the same whole batches:
     each is padded to a size that splits over the devices (`distributed.padded_size`; the
     padding weighs 0) and each process places its rows, so every process returns the same
     scores. All processes of the run must call this together; only process 0 shows progress.
     """
-    fn = _jitted_batch_scores(state_lib.compile_key(config), context_frames, methods, mesh)
+    fn = _jitted_batch_scores(state_lib.compile_key(config), context_frames, ablations, mesh)
     key = jax.random.PRNGKey(config.eval.seed)
-    accumulator = Accumulator()
+    other_trial = "condition_other_trial" in ablations
     shown = set(shown)
-    samples: list[dict] = []
-    windows = 0
+    scored = ScoredSplit([], 0, [])
     shows_progress = total and distributed.is_main_process()
     progress = Progress(total, label, unit="batches") if shows_progress else None
     batch_size = None
@@ -269,6 +271,8 @@ def score_split(
             batch_size = len(raw["action"])
             if mesh is not None:
                 batch_size = distributed.padded_size(batch_size, mesh)
+        if other_trial:
+            raw = {**raw, OTHER_CONDITION: ablations_lib.other_trial_condition(trials, config, raw)}
         padded, weights = pad_batch(raw, batch_size)
         if mesh is None:
             batch = train_step.place_batch(model_batch(padded))
@@ -279,9 +283,10 @@ def score_split(
         # A host key: on a mesh, jit replicates it onto every process's devices.
         window_key = np.asarray(jax.random.fold_in(key, index))
         scores, predictions = fn(params, batch, window_key)
-        accumulator.add(jax.device_get(scores), weights)
+        rows = np.asarray(padded["trial"]) if "trial" in padded else np.zeros(batch_size, int)
+        scored.batches.append(BatchScores(jax.device_get(scores), weights, rows))
         n = len(raw["action"])
-        picked = [i for i in range(n) if windows + i in shown]
+        picked = [i for i in range(n) if scored.windows + i in shown]
         if picked:
             predictions = distributed.gather(predictions)  # [B, T-1, H, W, C] on every process
             _, condition = rollout.model_inputs(config, raw)
@@ -295,10 +300,10 @@ def score_split(
                 }
                 if condition is not None:
                     sample["condition"] = np.asarray(condition[i])
-                samples.append(sample)
-        windows += n
+                scored.samples.append(sample)
+        scored.windows += n
         if progress:
-            progress.update(index + 1, force=index + 1 == total, windows=windows)
+            progress.update(index + 1, force=index + 1 == total, windows=scored.windows)
     if progress:
         progress.close()
-    return summarise(accumulator.per_step()), windows, samples
+    return scored

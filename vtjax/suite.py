@@ -10,11 +10,11 @@ A suite file (`configs/suites/NAME.json`, docs/experiments.md) holds:
 - `scales`: per scale, the folder of the experiment configs (relative to the suite file) and the
   overrides that make the scale (`--scale cpu` is the default);
 - `seeds`: the default training seeds (`train.seed`);
-- `groups`: per table or figure, the configs it compares, its evaluation variants ("default" =
+- `groups`: per table or figure, the configs it compares, its evaluation protocols ("default" =
   the run's own protocol, "occluded" = the same runs scored with the contact box occluded), the
   metrics of its table and whether it draws a per-step figure;
 - `findings`: claims made of paired comparisons (config A better than config B on a metric, in
-  an evaluation variant), judged by `vtjax.stats`;
+  an evaluation protocol), judged by `vtjax.stats`;
 - `protocol`: the checks that the scale lets the findings show (the proposed model's gain over
   copy-last-frame and over its shuffled-action baseline);
 - `controls`: positive controls, each a pair of configs of one group that differ by one input
@@ -23,7 +23,7 @@ A suite file (`configs/suites/NAME.json`, docs/experiments.md) holds:
 
 Every (config, seed) is an ordinary run directory `OUT/runs/<config>-seed<k>/` trained with
 `vtjax.training.train` (which resumes from the latest checkpoint), evaluated with
-`vtjax.evaluation.evaluate` and scored per trial with `vtjax.attribution.attribute`. A run is
+`vtjax.evaluation.evaluate` and scored per trial (`vtjax.attribution.Attribution`). A run is
 finished when `OUT/runs/<name>/suite-run.json` exists; finished runs are skipped, unfinished ones
 resumed, so the suite can be killed at any moment and rerun. `OUT/suite.json` records the suite,
 scale, seeds and overrides; a rerun with other settings is refused. The report (`OUT/report/`)
@@ -54,11 +54,22 @@ import time
 
 import numpy as np
 
-from vtjax import attribution, ceilings, evaluation, lock, stats, training
+from vtjax import (
+    ablations,
+    attribution,
+    ceilings,
+    cli,
+    evaluation,
+    lock,
+    metric_registry,
+    stats,
+    training,
+)
 from vtjax import config as config_lib
 from vtjax import data as data_lib
 from vtjax import run as run_lib
 from vtjax.config import Config
+from vtjax.errors import VtjaxError
 
 SUITES_DIR = pathlib.Path(__file__).resolve().parent.parent / "configs" / "suites"
 SUITE_KEYS = {
@@ -82,18 +93,7 @@ CEILING_KEYS = {"samples", "keep", "seed", "workers"}
 CEILINGS_FILE = "ceilings.json"
 # The score the ceilings, the input gains and the controls are compared on.
 CEILING_METRIC = "mae_moving"
-EVAL_VARIANTS = ("default", "occluded")
-HIGHER_IS_BETTER = {"ssim", "psnr", "ssim_inside", "ssim_outside", "psnr_inside", "psnr_outside"}
-METRIC_NAMES = {
-    "mae": "MAE",
-    "ssim": "SSIM",
-    "psnr": "PSNR",
-    "mae_moving": "moving-region MAE",
-    "mae_inside": "MAE inside the box",
-    "mae_outside": "MAE outside the box",
-    "ssim_inside": "SSIM inside the box",
-    "ssim_outside": "SSIM outside the box",
-}
+PROTOCOLS = ("default", "occluded")
 DONE = "suite-run.json"
 # OUT/suite.json and OUT/report/ are updated under this lock, by one process at a time.
 SHARED_LOCK = ".suite.lock"
@@ -101,7 +101,7 @@ SHARED_LOCK = ".suite.lock"
 POLL_SECONDS = 10.0
 
 
-class SuiteError(ValueError):
+class SuiteError(VtjaxError, ValueError):
     """A suite file, option or output folder is invalid; the message says which and the fix."""
 
 
@@ -156,9 +156,9 @@ def validate(suite: dict, where: str) -> dict:
     groups = suite["groups"]
     for name, group in groups.items():
         _check_keys(f"{where}: groups.{name}", group, GROUP_KEYS, {"title", "configs"})
-        bad = [v for v in group.get("eval", ["default"]) if v not in EVAL_VARIANTS]
+        bad = [v for v in group.get("eval", ["default"]) if v not in PROTOCOLS]
         if bad:
-            raise SuiteError(f"{where}: groups.{name}.eval {bad}: choose from {EVAL_VARIANTS}")
+            raise SuiteError(f"{where}: groups.{name}.eval {bad}: choose from {PROTOCOLS}")
     for i, finding in enumerate(suite.get("findings", [])):
         at = f"{where}: findings[{i}]"
         _check_keys(at, finding, FINDING_KEYS, {"id", "claim", "comparisons"})
@@ -267,8 +267,8 @@ def plan(settings: dict, out: pathlib.Path) -> list[Run]:
 
     Configs that resolve to the same settings (Table 2's 4 context frames is Table 1's proposed
     fusion) share one run, named after the first of them in the whole suite: it is trained once,
-    scored with every variant any group asks of it, and reported under each name. Names,
-    variants and sharing are worked out over all groups, so `--only` picks runs without
+    scored with every protocol any group asks of it, and reported under each name. Names,
+    protocols and sharing are worked out over all groups, so `--only` picks runs without
     changing them."""
     suite, scale = settings["suite"], settings["scale"]
     spec = suite["scales"][scale]
@@ -277,9 +277,9 @@ def plan(settings: dict, out: pathlib.Path) -> list[Run]:
     evals: dict[str, list[str]] = {}
     for group in suite["groups"].values():
         for name in group["configs"]:
-            for variant in group.get("eval", ["default"]):
-                if variant not in evals.setdefault(name, []):
-                    evals[name].append(variant)
+            for protocol in group.get("eval", ["default"]):
+                if protocol not in evals.setdefault(name, []):
+                    evals[name].append(protocol)
     selected = {
         name
         for group in selected_groups(suite, settings["only"])
@@ -290,7 +290,7 @@ def plan(settings: dict, out: pathlib.Path) -> list[Run]:
         workdirs: dict[str, pathlib.Path] = {}
         shared: dict[pathlib.Path, list[str]] = {}
         seed_runs = []
-        for name, variants in evals.items():
+        for name, protocols in evals.items():
             try:
                 config = config_lib.load(config_dir / name, [*overrides, f"train.seed={seed}"])
             except config_lib.ConfigError as err:
@@ -298,7 +298,7 @@ def plan(settings: dict, out: pathlib.Path) -> list[Run]:
             identity = json.dumps({**config_lib.to_dict(config), "name": ""}, sort_keys=True)
             workdir = workdirs.setdefault(identity, out / "runs" / f"{name}-seed{seed}")
             union = shared.setdefault(workdir, [])
-            union += [v for v in variants if v not in union]
+            union += [v for v in protocols if v not in union]
             seed_runs.append(Run(name, seed, workdir, config, ()))
         runs += [
             dataclasses.replace(run, evals=tuple(shared[run.workdir]))
@@ -387,8 +387,8 @@ def _record_settings(out: pathlib.Path, settings: dict) -> dict:
 # Running
 
 
-def eval_dir(run: Run, variant: str) -> pathlib.Path:
-    occlude = True if variant == "occluded" else run.config.data.occlude
+def eval_dir(run: Run, protocol: str) -> pathlib.Path:
+    occlude = True if protocol == "occluded" else run.config.data.occlude
     return evaluation.output_dir(run.workdir, run.config, run.config.eval.split, occlude)
 
 
@@ -483,11 +483,17 @@ def execute(run: Run) -> dict:
     if getattr(result, "status", "") == "interrupted":
         raise KeyboardInterrupt
     trained = time.perf_counter()
-    if not (run.workdir / "eval" / "metrics.json").is_file():
-        evaluation.evaluate(run.workdir)
-    for variant in run.evals:
-        occlude = True if variant == "occluded" else None
-        attribution.attribute(run.workdir, occlude=occlude, out=eval_dir(run, variant))
+    for protocol in PROTOCOLS:
+        evaluators = []
+        if protocol == "default" and not (run.workdir / "eval" / "metrics.json").is_file():
+            evaluators.append(evaluation.Scores)
+        if protocol in run.evals:
+            evaluators.append(attribution.Attribution)
+        if evaluators:
+            occlude = True if protocol == "occluded" else None
+            evaluation.evaluate(
+                run.workdir, evaluators, occlude=occlude, out=eval_dir(run, protocol)
+            )
     done = time.perf_counter()
     mark = {
         "config": run.config_name,
@@ -614,8 +620,8 @@ def run_suite(
 # Collecting per-trial scores
 
 
-def read_scores(run: Run, variant: str) -> dict | None:
-    path = eval_dir(run, variant) / "attribution.json"
+def read_scores(run: Run, protocol: str) -> dict | None:
+    path = eval_dir(run, protocol) / "attribution.json"
     if not finished(run) or not path.is_file():
         return None
     return json.loads(path.read_text())
@@ -671,10 +677,10 @@ def collect(out: pathlib.Path) -> tuple[dict, list[Run], dict]:
     runs = plan(settings, out)
     scores: dict = {}
     for run in runs:
-        for variant in run.evals:
-            report = read_scores(run, variant)
+        for protocol in run.evals:
+            report = read_scores(run, protocol)
             if report is not None:
-                scores.setdefault((run.config_name, variant), []).append(report)
+                scores.setdefault((run.config_name, protocol), []).append(report)
     return settings, runs, scores
 
 
@@ -688,11 +694,11 @@ def group_table(suite: dict, group: str, scores: dict) -> dict:
     spec = suite["groups"][group]
     metrics_ = spec.get("metrics", ["mae", "ssim", "mae_moving"])
     out = {"title": spec["title"], "metrics": metrics_, "evals": {}}
-    for variant in spec.get("eval", ["default"]):
+    for protocol in spec.get("eval", ["default"]):
         rows = []
         baselines = {}
         for name in spec["configs"]:
-            reports = scores.get((name, variant), [])
+            reports = scores.get((name, protocol), [])
             row = {"config": name, "seeds": len(reports), "values": {}, "attribution": {}}
             for metric in metrics_:
                 got = cells(reports, "model", metric)
@@ -702,14 +708,14 @@ def group_table(suite: dict, group: str, scores: dict) -> dict:
                     baselines[metric] = stats.interval(copy[0]).as_dict()
             if reports:
                 row["trials"] = len(reports[0]["trials"])
-                for method in attribution.VARIANTS[1:]:
+                for method in ablations.ABLATED:
                     pair = [cells(reports, m, "mae_moving") for m in ("model", method)]
                     if all(pair):
                         model_cells, method_cells = aligned(*pair)
                         gap = stats.improvement(model_cells, method_cells, same_runs=True)
                         row["attribution"][method] = gap.as_dict()
             rows.append(row)
-        out["evals"][variant] = {"rows": rows, "copy_last_frame": baselines}
+        out["evals"][protocol] = {"rows": rows, "copy_last_frame": baselines}
     return out
 
 
@@ -856,15 +862,15 @@ def controls_result(jobs: list[CeilingsJob], suite: dict, groups: list[str], con
 
 
 def comparison_result(comparison: dict, scores: dict) -> dict:
-    variant = comparison.get("eval", "default")
+    protocol = comparison.get("eval", "default")
     metric = comparison["metric"]
-    a = cells(scores.get((comparison["a"], variant), []), "model", metric)
-    b = cells(scores.get((comparison["b"], variant), []), "model", metric)
-    result = {**comparison, "eval": variant}
+    a = cells(scores.get((comparison["a"], protocol), []), "model", metric)
+    b = cells(scores.get((comparison["b"], protocol), []), "model", metric)
+    result = {**comparison, "eval": protocol}
     if not a or not b or aligned(a, b) is None:
         return {**result, "verdict": "missing", "improvement": None}
     va, vb = aligned(a, b)
-    higher = metric in HIGHER_IS_BETTER
+    higher = metric_registry.higher_is_better(metric)
     gain = stats.improvement(va, vb, higher_is_better=higher)
     margin = comparison.get("margin", stats.MARGIN) * abs(float(vb.mean()))
     verdict = stats.verdict(comparison["expect"], gain.low, gain.high, margin, gain.seeds)
@@ -990,9 +996,9 @@ def tables_markdown(report: dict) -> str:
     if report["missing"]:
         lines += [f"Missing runs ({len(report['missing'])}): {', '.join(report['missing'])}", ""]
     for table in report["tables"].values():
-        for variant, body in table["evals"].items():
-            title = table["title"] + ("" if variant == "default" else f" ({variant})")
-            names = [METRIC_NAMES.get(m, m) for m in table["metrics"]]
+        for protocol, body in table["evals"].items():
+            title = table["title"] + ("" if protocol == "default" else f" ({protocol})")
+            names = [metric_registry.title(m) for m in table["metrics"]]
             lines += [f"## {title}", "", "| config | seeds | " + " | ".join(names) + " |"]
             lines.append("| --- | --- |" + " --- |" * len(names))
             for row in body["rows"]:
@@ -1002,7 +1008,7 @@ def tables_markdown(report: dict) -> str:
             lines += ["| copy last frame | | " + " | ".join(copy) + " |", ""]
             attributed = [r for r in body["rows"] if r["attribution"]]
             if attributed:
-                methods = [m for m in attribution.VARIANTS[1:] if m != "copy_last_frame"]
+                methods = [m for m in ablations.ABLATED if m != "copy_last_frame"]
                 lines += [
                     "Attribution: moving-region MAE of the ablated input minus the intact model "
                     "(positive: the model uses that input).",
@@ -1165,8 +1171,8 @@ def plot_group(path: pathlib.Path, suite: dict, group: str, scores: dict) -> Non
     moving-region MAE (and MAE inside the box when the table has it); no figure while none of
     the group's runs is finished."""
     spec = suite["groups"][group]
-    variant = spec.get("eval", ["default"])[-1]
-    if not any(scores.get((name, variant)) for name in spec["configs"]):
+    protocol = spec.get("eval", ["default"])[-1]
+    if not any(scores.get((name, protocol)) for name in spec["configs"]):
         return
     import matplotlib
 
@@ -1184,7 +1190,7 @@ def plot_group(path: pathlib.Path, suite: dict, group: str, scores: dict) -> Non
             (spec["configs"][0], "copy_last_frame")
         ]
         for name, method in curves:
-            reports = scores.get((name, variant), [])
+            reports = scores.get((name, protocol), [])
             if not reports or metric not in reports[0]["variants"].get(method, {}):
                 continue
             steps = reports[0]["steps"]
@@ -1203,10 +1209,10 @@ def plot_group(path: pathlib.Path, suite: dict, group: str, scores: dict) -> Non
             (line,) = ax.plot(xs, means, style, label=label)
             ax.fill_between(xs, lows, highs, color=line.get_color(), alpha=0.2)
         ax.set_xlabel("predicted step")
-        ax.set_ylabel(METRIC_NAMES.get(metric, metric))
+        ax.set_ylabel(metric_registry.title(metric))
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7)
-    fig.suptitle(spec["title"] + ("" if variant == "default" else f" ({variant})"), fontsize=9)
+    fig.suptitle(spec["title"] + ("" if protocol == "default" else f" ({protocol})"), fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -1257,6 +1263,7 @@ def _list(text: str) -> list[str]:
     return [item.strip() for item in text.split(",") if item.strip()]
 
 
+@cli.command
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
@@ -1277,12 +1284,6 @@ def main(argv: list[str] | None = None) -> int:
             wait=not args.no_wait,
             with_ceilings=not args.no_ceilings,
         )
-    except (SuiteError, *run_lib.USER_ERRORS) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except training.NonFiniteLoss as err:  # as train.py reports it
-        print(f"error: {err}", file=sys.stderr)
-        return 1
     except KeyboardInterrupt:
         print("interrupted: rerun the same command to continue", file=sys.stderr)
         return 130

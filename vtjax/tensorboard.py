@@ -26,7 +26,7 @@ import sys
 
 import numpy as np
 
-from vtjax import distributed, reports, scores
+from vtjax import ablations, distributed, metric_registry, reports
 from vtjax import run as run_lib
 from vtjax.config import Config, ConfigError
 
@@ -117,7 +117,7 @@ def open_training_log(config: Config, workdir: pathlib.Path, resumed_step: int) 
             return None
         return EventLog(workdir, purge_step=resumed_step + 1)
 
-    return distributed.on_main(open_log, run_lib.USER_ERRORS)
+    return distributed.on_main(open_log)
 
 
 def write_evaluation(
@@ -136,11 +136,11 @@ def write_evaluation(
         return
     step = report["checkpoint"]["step"]
     try:
-        for method in scores.METHODS:
-            for name in scores.SCORES:
-                value = report[method][f"{name}_mean"]
+        for method in ablations.BASELINES:
+            for metric in metric_registry.WHOLE_FRAME:
+                value = report[method][f"{metric.name}_mean"]
                 if value is not None:
-                    log.writer.add_scalar(f"{folder}/{method}/{name}", value, step)
+                    log.writer.add_scalar(f"{folder}/{method}/{metric.name}", value, step)
         for index, sample in enumerate(samples):
             frames = reports.sample_frames(sample, config)
             log.image(f"{folder}/sample{index}", np.concatenate(frames, axis=0), step)

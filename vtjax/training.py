@@ -45,17 +45,19 @@ import time
 import jax
 from jax.sharding import Mesh
 
-from vtjax import distributed, scores, tensorboard, train_step
+from vtjax import distributed, metric_registry, scores, tensorboard, train_step
 from vtjax import run as run_lib
 from vtjax import state as state_lib
 from vtjax.config import Config
+from vtjax.errors import VtjaxError
 from vtjax.progress import Progress
-from vtjax.run import RunDirError  # noqa: F401  (callers catch training.RunDirError)
 
 
-class NonFiniteLoss(RuntimeError):
+class NonFiniteLoss(VtjaxError, RuntimeError):
     """Training produced a NaN or infinite loss or parameter at `step`; `restore_point` says
     which checkpoint a rerun resumes from."""
+
+    exit_code = 1
 
     def __init__(self, step: int, loss: float, restore_point: str):
         self.step, self.loss, self.restore_point = step, loss, restore_point
@@ -284,16 +286,17 @@ def _validate(params, config: Config, iterator, mesh: Mesh) -> dict:
     (always the same windows: the iterator is rewound first), computed through `mesh` on every
     process."""
     iterator.set_state({"epoch": 0, "position": 0})
-    results, windows, _ = scores.score_split(
+    scored = scores.score_split(
         params,
         config,
         itertools.islice(iter(iterator), config.train.eval_batches),
         context_frames=config.eval.context_frames,
-        methods=("model", "copy_last_frame"),
+        ablations=("model", "copy_last_frame"),
         mesh=mesh,
     )
-    row = {name: results["model"][f"{name}_mean"] for name in scores.SCORES}
+    results = scored.means(("model", "copy_last_frame"))
+    row = {m.name: results["model"][f"{m.name}_mean"] for m in metric_registry.WHOLE_FRAME}
     row["copy_last_frame_mae"] = results["copy_last_frame"]["mae_mean"]
     row["copy_last_frame_mae_moving"] = results["copy_last_frame"]["mae_moving_mean"]
-    row["windows"] = windows
+    row["windows"] = scored.windows
     return row

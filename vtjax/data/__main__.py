@@ -14,6 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from vtjax import cli
+
 from .format import DataError, load_dataset, validate
 from .synth import DEFAULT_TRIALS, OBJECT_MIXES, synthesize
 from .synth_physics import FRAMINGS
@@ -119,13 +121,10 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+@cli.command
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except DataError as err:  # a data defect is a message, never a traceback
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    return args.func(args)
 
 
 if __name__ == "__main__":

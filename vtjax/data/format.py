@@ -18,6 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from vtjax.errors import VtjaxError
+
 FORMAT_VERSION = 1
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 # Files with a frame number but another image type: reported instead of silently ignored.
@@ -31,7 +33,7 @@ MAX_REPEATS = 3
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
-class DataError(Exception):
+class DataError(VtjaxError):
     """A dataset defect, with a message that names the trial, the file and the fix."""
 
 
