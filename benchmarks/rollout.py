@@ -21,22 +21,9 @@ import subprocess
 import sys
 import time
 
+from matmul_peak import matmul_peak_gflops  # benchmarks/, this script's folder
+
 CASES = {64: 8, 256: 1}
-
-
-def matmul_peak_gflops(n: int = 2048, repeats: int = 10) -> float:
-    import jax
-    import jax.numpy as jnp
-
-    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    f = jax.jit(lambda x: x @ x)
-    f(a).block_until_ready()
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        f(a).block_until_ready()
-        best = min(best, time.perf_counter() - start)
-    return 2 * n**3 / best / 1e9
 
 
 def make_case(size: int, batch: int, width: float, seq_len: int, unroll: bool):

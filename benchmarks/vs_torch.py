@@ -63,6 +63,9 @@ from jax.extend import core as jax_core
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))  # also when a test loads this file by path
+
+from matmul_peak import matmul_peak_gflops  # noqa: E402
 
 from vtjax import compiler, convert, predictor, torch_ref, train_step  # noqa: E402
 from vtjax import config as config_lib  # noqa: E402
@@ -114,19 +117,6 @@ def steal_share(before: list[int], after: list[int]) -> float | None:
         return None
     delta = [b - a for a, b in zip(before, after, strict=True)]
     return delta[7] / max(1, sum(delta))
-
-
-def matmul_peak_gflops(n: int = 2048, repeats: int = 10) -> float:
-    """Best float32 `n x n` matmul rate of jitted JAX, GFLOP/s."""
-    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    f = compiler.jit(lambda x: x @ x)
-    f(a).block_until_ready()
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        f(a).block_until_ready()
-        best = min(best, time.perf_counter() - start)
-    return 2 * n**3 / best / 1e9
 
 
 def step_gflop(config, params, batch) -> float:

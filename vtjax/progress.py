@@ -11,10 +11,13 @@ import sys
 import time
 
 
-def _clock(seconds: float) -> str:
+def clock(seconds: float, *, hours_always: bool = False) -> str:
+    """`m:ss`, or `h:mm:ss` from an hour on (or always, with `hours_always`)."""
     minutes, seconds = divmod(int(seconds), 60)
     hours, minutes = divmod(minutes, 60)
-    return f"{hours}:{minutes:02d}:{seconds:02d}" if hours else f"{minutes}:{seconds:02d}"
+    if hours or hours_always:
+        return f"{hours}:{minutes:02d}:{seconds:02d}"
+    return f"{minutes}:{seconds:02d}"
 
 
 class Progress:
@@ -47,7 +50,7 @@ class Progress:
         parts += [f"{key} {value:.5g}" for key, value in fields.items()]
         if rate > 0:
             parts.append(f"{rate:.3g} {self.unit}/s")
-            parts.append(f"eta {_clock((self.total - done) / rate)}")
+            parts.append(f"eta {clock((self.total - done) / rate)}")
         self._line = "  ".join(parts)
         if self.tty:
             sys.stderr.write("\r" + self._line + "\x1b[K")

@@ -70,6 +70,7 @@ from vtjax import data as data_lib
 from vtjax import run as run_lib
 from vtjax.config import Config
 from vtjax.errors import VtjaxError
+from vtjax.progress import clock
 
 SUITES_DIR = pathlib.Path(__file__).resolve().parent.parent / "configs" / "suites"
 SUITE_KEYS = {
@@ -507,12 +508,6 @@ def execute(run: Run) -> dict:
     return mark
 
 
-def _clock(seconds: float) -> str:
-    minutes, seconds = divmod(int(seconds), 60)
-    hours, minutes = divmod(minutes, 60)
-    return f"{hours}:{minutes:02d}:{seconds:02d}"
-
-
 def work_through(runs: list[Run] | list[CeilingsJob], *, wait: bool = True) -> dict[str, dict]:
     """Executes every unfinished run (or CeilingsJob) that no other process holds, in suite
     order, pass after pass, until every run is finished or, without `wait`, until the others
@@ -559,7 +554,7 @@ def work_through(runs: list[Run] | list[CeilingsJob], *, wait: bool = True) -> d
             eta = elapsed / (count - finished_before) * (len(runs) - count)
             print(
                 f"{run.name} done: {what}; {count} of {len(runs)} finished; elapsed "
-                f"{_clock(elapsed)}, eta {_clock(eta)}",
+                f"{clock(elapsed, hours_always=True)}, eta {clock(eta, hours_always=True)}",
                 flush=True,
             )
         if not held or not wait:
