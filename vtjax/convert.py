@@ -7,9 +7,11 @@
     python -m vtjax.convert to-torch --workdir DIR MODEL.pt
 
 `KEY_MAP` is the whole correspondence: one row per module, with the layout that says how its
-arrays are rearranged. The conversion is a pure permutation of values, so both directions
-round-trip bit for bit. Every key the config's model expects must be present with the right
-shape and nothing else may be there: otherwise `KeyMismatchError` names each offending key.
+arrays are rearranged; the encoders' and the mask decoder's rows come from `vtjax.predictor`'s
+stage tables (`stage_rows`), so the architecture is written down once. The conversion is a pure
+permutation of values, so both directions round-trip bit for bit. Every key the config's model
+expects must be present with the right shape and nothing else may be there: otherwise
+`KeyMismatchError` names each offending key.
 
 A `.pt` file is either a bare `state_dict` or a dict holding one under "state_dict", optionally
 with the vtjax "config", the "action_stats" the model was trained with and the "step"
@@ -40,23 +42,29 @@ NORM = "norm"  # scale <-> weight, bias <-> bias (both [C])
 CDNA = "cdna"  # the CDNA dense layer; see `cdna_kernel_to_torch`
 LSTM = "lstm"  # gates (CONV) and norm (NORM)
 
+
+def stage_rows(jax_module: str, torch_module: str, stages) -> tuple:
+    """The KEY_MAP rows of one of `vtjax.predictor`'s stage tables: conv stage `encK` is the
+    torch module's `convK`, up stage `upK` its `deconvK`, either's LayerNorm its `normK`; ConvLSTM
+    stages keep their names; skips have no parameters."""
+    rows = []
+    for kind, name, _, _, normed in stages:
+        if kind == "lstm":
+            rows.append((f"{jax_module}/{name}", f"{torch_module}.{name}", LSTM))
+        elif kind in ("conv", "up"):
+            index = name.removeprefix("enc").removeprefix("up")
+            layer, layout = ("conv", CONV) if kind == "conv" else ("deconv", CONV_T)
+            rows.append((f"{jax_module}/{name}", f"{torch_module}.{layer}{index}", layout))
+            if normed:
+                rows.append((f"{jax_module}/{name}_norm", f"{torch_module}.norm{index}", NORM))
+    return tuple(rows)
+
+
 # fmt: off
 KEY_MAP = (
     # JAX module                       PyTorch module                      layout
-    ("target_encoder/enc0",            "target_encoder.conv0",             CONV),
-    ("target_encoder/enc0_norm",       "target_encoder.norm0",             NORM),
-    ("target_encoder/lstm1",           "target_encoder.lstm1",             LSTM),
-    ("target_encoder/lstm2",           "target_encoder.lstm2",             LSTM),
-    ("target_encoder/enc1",            "target_encoder.conv1",             CONV),
-    ("target_encoder/lstm3",           "target_encoder.lstm3",             LSTM),
-    ("target_encoder/lstm4",           "target_encoder.lstm4",             LSTM),
-    ("target_encoder/enc2",            "target_encoder.conv2",             CONV),
-    ("condition_encoder/enc0",         "condition_encoder.conv0",          CONV),
-    ("condition_encoder/enc0_norm",    "condition_encoder.norm0",          NORM),
-    ("condition_encoder/lstm1",        "condition_encoder.lstm1",          LSTM),
-    ("condition_encoder/enc1",         "condition_encoder.conv1",          CONV),
-    ("condition_encoder/lstm2",        "condition_encoder.lstm2",          LSTM),
-    ("condition_encoder/enc2",         "condition_encoder.conv2",          CONV),
+    *stage_rows("target_encoder", "target_encoder", predictor.TARGET_ENCODER),
+    *stage_rows("condition_encoder", "condition_encoder", predictor.CONDITION_ENCODER),
     ("fusion/conv",                    "fusion.conv",                      CONV),
     # n = 1, 2, ... in JAX; nn.ModuleList counts from i = n - 1 = 0.
     ("fusion/lstm{n}",                 "fusion.lstms.{i}",                 LSTM),
@@ -65,12 +73,7 @@ KEY_MAP = (
     ("fusion/cbam/spatial",            "fusion.cbam.spatial_gate.conv",    CONV),
     ("bottleneck",                     "bottleneck",                       CONV),
     ("cdna_kernels",                   "cdna_fc",                          CDNA),
-    ("mask_decoder/up1",               "mask_decoder.deconv1",             CONV_T),
-    ("mask_decoder/lstm1",             "mask_decoder.lstm1",               LSTM),
-    ("mask_decoder/up2",               "mask_decoder.deconv2",             CONV_T),
-    ("mask_decoder/lstm2",             "mask_decoder.lstm2",               LSTM),
-    ("mask_decoder/up3",               "mask_decoder.deconv3",             CONV_T),
-    ("mask_decoder/up3_norm",          "mask_decoder.norm3",               NORM),
+    *stage_rows("mask_decoder", "mask_decoder", predictor.MASK_DECODER),
     ("mask_decoder/logits",            "mask_decoder.masks",               CONV),
     ("mask_decoder/image",             "mask_decoder.image",               CONV),
 )
@@ -330,15 +333,7 @@ def write_run(
                 f"{run.workdir} already holds a trained run (step {run.restored.step}): choose "
                 "another --workdir, or pass --overwrite to move it aside"
             )
-        # The run's key as state.init_state derives it from train.seed; init_state itself would
-        # also draw a full set of parameters only to discard them.
-        _, rng = jax.random.split(jax.random.PRNGKey(config.train.seed))
-        state = state_lib.TrainState(
-            step=jnp.asarray(step, jnp.int32),
-            params=params,
-            opt_state=state_lib.optimizer(config).init(params),
-            rng=rng,
-        )
+        state = state_lib.init_state(config, params, step)
         meta = run_lib.run_meta(config, run.data, step, None, state.rng, None, None)
         run.checkpoints.save("latest", step, state, {**meta, "converted_from": source})
         return run.workdir

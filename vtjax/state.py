@@ -31,13 +31,15 @@ def optimizer(config: Config) -> optax.GradientTransformation:
     return optax.adam(config.train.learning_rate)
 
 
-def init_state(config: Config) -> TrainState:
-    """Fresh parameters and optimiser state from `train.seed`."""
+def init_state(config: Config, params: Any = None, step: int = 0) -> TrainState:
+    """A fresh optimiser state and the run's key from `train.seed`, with fresh parameters, or
+    with `params` at `step` (a converted checkpoint: `vtjax.convert.write_run`)."""
     root = jax.random.PRNGKey(config.train.seed)
     init_key, rng = jax.random.split(root)
-    params = model.init_params(config, init_key)
+    if params is None:
+        params = model.init_params(config, init_key)
     state = TrainState(
-        step=jnp.zeros((), jnp.int32),
+        step=jnp.asarray(step, jnp.int32),
         params=params,
         opt_state=optimizer(config).init(params),
         rng=rng,
