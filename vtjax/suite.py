@@ -209,7 +209,7 @@ def load_suite(name: str | pathlib.Path) -> tuple[dict, pathlib.Path]:
 
 
 @dataclasses.dataclass(frozen=True)
-class Run:
+class SuiteRun:
     """One (config, seed) of the suite and where it lives."""
 
     config_name: str
@@ -263,7 +263,7 @@ def selected_groups(suite: dict, only: list[str] | None) -> list[str]:
     return [g for g in groups if g in only]
 
 
-def plan(settings: dict, out: pathlib.Path) -> list[Run]:
+def plan(settings: dict, out: pathlib.Path) -> list[SuiteRun]:
     """The runs of the recorded `settings` (see `settings_for`), in suite order.
 
     Configs that resolve to the same settings (Table 2's 4 context frames is Table 1's proposed
@@ -300,7 +300,7 @@ def plan(settings: dict, out: pathlib.Path) -> list[Run]:
             workdir = workdirs.setdefault(identity, out / "runs" / f"{name}-seed{seed}")
             union = shared.setdefault(workdir, [])
             union += [v for v in protocols if v not in union]
-            seed_runs.append(Run(name, seed, workdir, config, ()))
+            seed_runs.append(SuiteRun(name, seed, workdir, config, ()))
         runs += [
             dataclasses.replace(run, evals=tuple(shared[run.workdir]))
             for run in seed_runs
@@ -309,9 +309,9 @@ def plan(settings: dict, out: pathlib.Path) -> list[Run]:
     return runs
 
 
-def distinct(runs: list[Run]) -> list[Run]:
+def distinct(runs: list[SuiteRun]) -> list[SuiteRun]:
     """The runs to train: one per run directory, the first name that asks for it."""
-    first: dict[pathlib.Path, Run] = {}
+    first: dict[pathlib.Path, SuiteRun] = {}
     for run in runs:
         first.setdefault(run.workdir, run)
     return list(first.values())
@@ -388,16 +388,16 @@ def _record_settings(out: pathlib.Path, settings: dict) -> dict:
 # Running
 
 
-def eval_dir(run: Run, protocol: str) -> pathlib.Path:
+def eval_dir(run: SuiteRun, protocol: str) -> pathlib.Path:
     occlude = True if protocol == "occluded" else run.config.data.occlude
     return evaluation.output_dir(run.workdir, run.config, run.config.eval.split, occlude)
 
 
-def finished(run: Run | CeilingsJob) -> bool:
+def finished(run: SuiteRun | CeilingsJob) -> bool:
     return run.mark.is_file()
 
 
-def ceiling_jobs(settings: dict, out: pathlib.Path, runs: list[Run]) -> list[CeilingsJob]:
+def ceiling_jobs(settings: dict, out: pathlib.Path, runs: list[SuiteRun]) -> list[CeilingsJob]:
     """The CeilingsJobs of the selected groups, one per distinct `_ceiling_inputs` of their
     first configs (Tables 1 and 2 share their data: one computation); none when the suite turns
     ceilings off. `runs` is the plan (`plan`) of the recorded settings."""
@@ -475,7 +475,7 @@ def execute_ceilings(job: CeilingsJob) -> dict:
     return entry
 
 
-def execute(run: Run) -> dict:
+def execute(run: SuiteRun) -> dict:
     """Trains (or resumes), evaluates and scores one run, then marks it finished (DONE: its
     timings and the pid and host that finished it); returns the mark. The caller holds the
     run's lock: another process could otherwise take the run between training and the mark."""
@@ -508,7 +508,7 @@ def execute(run: Run) -> dict:
     return mark
 
 
-def work_through(runs: list[Run] | list[CeilingsJob], *, wait: bool = True) -> dict[str, dict]:
+def work_through(runs: list[SuiteRun] | list[CeilingsJob], *, wait: bool = True) -> dict[str, dict]:
     """Executes every unfinished run (or CeilingsJob) that no other process holds, in suite
     order, pass after pass, until every run is finished or, without `wait`, until the others
     hold all the rest; returns what the others hold (`{run name: its lock file's JSON}`, empty
@@ -615,7 +615,7 @@ def run_suite(
 # Collecting per-trial scores
 
 
-def read_scores(run: Run, protocol: str) -> dict | None:
+def read_scores(run: SuiteRun, protocol: str) -> dict | None:
     path = eval_dir(run, protocol) / "attribution.json"
     if not finished(run) or not path.is_file():
         return None
@@ -667,7 +667,7 @@ def per_step_cells(reports: list[dict], method: str, metric: str, step: int) -> 
 # The report
 
 
-def collect(out: pathlib.Path) -> tuple[dict, list[Run], dict]:
+def collect(out: pathlib.Path) -> tuple[dict, list[SuiteRun], dict]:
     settings = json.loads(_settings_file(out).read_text())
     runs = plan(settings, out)
     scores: dict = {}
@@ -731,7 +731,7 @@ def one_input_apart(a: Config, b: Config) -> tuple[str, Config, Config] | None:
     return None
 
 
-def check_controls(suite: dict, runs: list[Run]) -> None:
+def check_controls(suite: dict, runs: list[SuiteRun]) -> None:
     """Each control's `with` and `without` differ by its sense alone (`one_input_apart`): the
     condition sense named by `sense`, or action."""
     configs = {run.config_name: run.config for run in runs}

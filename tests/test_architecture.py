@@ -1,0 +1,58 @@
+"""The layers of docs/architecture.md: every module of vtjax is placed in one, and no import
+points up (read from the source with `ast`, nothing imported)."""
+
+import ast
+import pathlib
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+# Bottom to top, as docs/architecture.md draws them.
+LAYERS = (
+    "errors config cli metrics winograd compiler progress data data.format data.pipeline "
+    "data.synth data.synth_physics data.synth_tactile data.synth_vision",
+    "layers cdna predictor rollout model torch_ref",
+    "run checkpoint lock state train_step distributed",
+    "evaluation ablations scores attribution explain metric_registry reports stats tensorboard "
+    "prediction",
+    "training convert data.__main__",
+    "suite ceilings",
+)
+LAYER = {name: level for level, names in enumerate(LAYERS) for name in names.split()}
+
+
+def module_name(path: pathlib.Path) -> str:
+    parts = path.relative_to(ROOT / "vtjax").with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def imported(path: pathlib.Path, name: str) -> set[str]:
+    """The vtjax modules `path` (module `name`) imports, relative imports resolved."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if not isinstance(node, ast.ImportFrom):
+            continue
+        if node.level:
+            base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1])
+            module = ".".join(p for p in (base, node.module or "") if p)
+        elif (node.module or "").startswith("vtjax"):
+            module = node.module.removeprefix("vtjax").removeprefix(".")
+        else:
+            continue
+        for alias in node.names:
+            child = f"{module}.{alias.name}" if module else alias.name
+            out.add(child if child in LAYER else module)
+    return {m for m in out if m and m != "__version__"}
+
+
+def test_every_module_has_a_layer_and_no_import_points_up():
+    upward = []
+    for path in sorted((ROOT / "vtjax").rglob("*.py")):
+        name = module_name(path)
+        if not name or name.startswith("control"):  # the package root; a sibling's package
+            continue
+        assert name in LAYER, f"vtjax.{name} is in no layer of docs/architecture.md"
+        for dependency in imported(path, name):
+            assert dependency in LAYER, f"vtjax.{name} imports vtjax.{dependency}, in no layer"
+            if LAYER[dependency] > LAYER[name]:
+                upward.append(f"vtjax.{name} -> vtjax.{dependency}")
+    assert not upward, upward
