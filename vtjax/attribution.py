@@ -35,8 +35,8 @@ from vtjax import metric_registry, scores, stats
 from vtjax import run as run_lib
 from vtjax.config import Config
 
-# The attribution (and the explanation pictures) restore and score a run in one process; a
-# multi-host run's CLIs print this instead.
+# The attribution (and the explanation pictures) run in a single process: they write their files
+# without `distributed.on_main`. A multi-host run's CLIs print this instead.
 SINGLE_PROCESS_ONLY = (
     "attribution skipped: it runs in a single process; score it with "
     "python evaluate.py --workdir {workdir}"
