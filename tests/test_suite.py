@@ -174,47 +174,6 @@ def trained_steps(workdir: pathlib.Path) -> list[int]:
     return [row["step"] for row in rows if row["split"] == "train"]
 
 
-def test_two_processes_on_one_folder_split_the_runs_and_give_one_processs_report(
-    straight, tmp_path
-):
-    straight, extra = straight
-    shared = tmp_path / "shared"
-    processes = [
-        subprocess.Popen(
-            suite_command(shared, extra),
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=ENV,
-        )
-        for _ in range(2)
-    ]
-    outputs = [process.communicate(timeout=900) for process in processes]
-    for process, (_, stderr) in zip(processes, outputs, strict=True):
-        assert process.returncode == 0, stderr
-        assert "Traceback" not in stderr
-    # Each process names the runs it finished; each run's mark names the process that did.
-    done = [
-        {line.split(" done: ")[0] for line in stdout.splitlines() if " done: train " in line}
-        for stdout, _ in outputs
-    ]
-    settings = json.loads((shared / "suite.json").read_text())
-    names = {run.name for run in suite.distinct(suite.plan(settings, shared))}
-    assert len(names) == 4
-    assert done[0] and done[1] and not done[0] & done[1] and done[0] | done[1] == names
-    steps = json.loads((straight / "runs" / "vision_action-seed0" / "config.json").read_text())
-    steps = steps["train"]["steps"]
-    for process, runs in zip(processes, done, strict=True):
-        for name in runs:
-            mark = json.loads((shared / "runs" / name / suite.DONE).read_text())
-            assert (mark["pid"], mark["host"]) == (process.pid, socket.gethostname())
-            # Trained once, by that process: every step logged once, none redone.
-            assert trained_steps(shared / "runs" / name) == list(range(1, steps + 1))
-            assert not (shared / "runs" / name / "metrics.orphaned.jsonl").exists()
-    assert report_files(shared) == report_files(straight)
-
-
 # Holds the lock of the run directory argv[1] and rewrites its lock file to name a process on
 # another host (pid argv[2], which is not alive here): only the flock says the lock is held.
 FOREIGN_HOLDER = """
@@ -231,10 +190,63 @@ time.sleep(600)
 """
 
 
-def test_a_run_held_by_another_host_is_skipped_and_taken_over_once_its_holder_ends(
+class Suite:
+    """A suite subprocess whose stdout and stderr are read line by line as they come (a thread
+    each), so a test can wait for a line while it runs, and two of them never block each other
+    on a full pipe."""
+
+    def __init__(self, out: pathlib.Path, extra: list[str], *options: str):
+        command = suite_command(out, extra, *options)
+        self.process = subprocess.Popen(
+            command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV
+        )
+        self.lines = {"stdout": [], "stderr": []}
+        self.readers = [
+            threading.Thread(target=self._read, args=(stream, self.lines[name]), daemon=True)
+            for name, stream in (("stdout", self.process.stdout), ("stderr", self.process.stderr))
+        ]
+        for reader in self.readers:
+            reader.start()
+
+    @staticmethod
+    def _read(stream, lines: list[str]) -> None:
+        for line in stream:
+            lines.append(line)
+
+    def printed(self, start: str) -> bool:
+        return any(line.startswith(start) for line in list(self.lines["stdout"]))
+
+    def finish(self, timeout: float) -> tuple[str, str]:
+        """(stdout, stderr) once the process has ended; asserts that it succeeded."""
+        self.process.wait(timeout=timeout)
+        for reader in self.readers:
+            reader.join()
+        stdout, stderr = ("".join(self.lines[name]) for name in ("stdout", "stderr"))
+        assert self.process.returncode == 0, stderr
+        assert "Traceback" not in stderr
+        return stdout, stderr
+
+    def kill(self) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+        self.process.wait()
+
+
+def done_runs(stdout: str) -> set[str]:
+    """The runs a suite process says it finished."""
+    return {line.split(" done: ")[0] for line in stdout.splitlines() if " done: train " in line}
+
+
+def test_processes_on_one_folder_split_the_runs_leave_a_held_one_and_give_one_processs_report(
     straight, tmp_path
 ):
-    _, extra = straight
+    """One output folder, whose run vision_action-seed0 is held by a process on another host.
+    A process that does not wait (--seeds 0 --no-wait) does the free seed-0 run and leaves the
+    held one to its holder, without stealing it. Then two processes started together split the
+    other runs between them, wait for the held run, and one of them takes it over once its
+    holder has ended. Every run is trained once, by the process its mark names, and the report
+    is that of one process running the suite uninterrupted."""
+    straight, extra = straight
     out = tmp_path / "out"
     held, free = out / "runs" / "vision_action-seed0", out / "runs" / "vision_only-seed0"
     gone = subprocess.Popen(["true"])
@@ -246,55 +258,61 @@ def test_a_run_held_by_another_host_is_skipped_and_taken_over_once_its_holder_en
         text=True,
         env=ENV,
     )
+    started = []
     try:
         assert holder.stdout.readline().strip() == "held"
         # Without waiting: the free run is done, the held one left to its holder, not stolen.
-        first = subprocess.run(
-            suite_command(out, extra, "--seeds", "0", "--no-wait"),
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            env=ENV,
-            timeout=600,
-        )
-        assert first.returncode == 0, first.stderr
-        assert "Traceback" not in first.stderr
-        skips = [line for line in first.stdout.splitlines() if line.startswith("skip ")]
+        started.append(first := Suite(out, extra, "--seeds", "0", "--no-wait"))
+        first_stdout, _ = first.finish(timeout=600)
+        skips = [line for line in first_stdout.splitlines() if line.startswith("skip ")]
         assert len(skips) == 1 and skips[0].startswith("skip vision_action-seed0: held by pid")
         assert "on host node-b" in skips[0]
-        assert "left to the processes that hold them: vision_action-seed0" in first.stdout
+        assert "left to the processes that hold them: vision_action-seed0" in first_stdout
         assert (free / suite.DONE).is_file() and not (held / suite.DONE).exists()
         assert not (held / "metrics.jsonl").exists()
         assert json.loads((held / ".vtjax.lock").read_text())["host"] == "node-b"
         tables = json.loads((out / "report" / "tables.json").read_text())
         assert tables["missing"] == ["vision_action-seed0"]
 
-        # Waiting: the suite looks again, and takes the run over once its holder has ended.
-        second = subprocess.Popen(
-            suite_command(out, extra, "--seeds", "0"),
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=ENV,
-        )
-        lines = []
-        for line in second.stdout:
-            lines.append(line)
-            if line.startswith("waiting for the other processes to finish vision_action-seed0"):
-                break
-        assert lines and lines[-1].startswith("waiting"), lines
+        # Two processes that wait: they look again, and take the run over once its holder ends.
+        pair = [Suite(out, extra) for _ in range(2)]
+        started += pair
+        waiting = "waiting for the other processes to finish vision_action-seed0"
+        deadline = time.monotonic() + 900
+        while not any(process.printed(waiting) for process in pair):
+            assert all(process.process.poll() is None for process in pair), "one ended early"
+            assert time.monotonic() < deadline, "neither process waited for the held run"
+            time.sleep(0.2)
         holder.kill()
         holder.wait()
-        stdout, stderr = second.communicate(timeout=600)
-        assert second.returncode == 0, stderr
-        assert "Traceback" not in stderr
-        assert "taking over the stale lock" in stderr and "node-b" in stderr
-        assert "vision_action-seed0 done: train" in stdout
-        assert json.loads((out / "report" / "tables.json").read_text())["missing"] == []
+        outputs = [process.finish(timeout=900) for process in pair]
     finally:
         holder.kill()
         holder.wait()
+        for process in started:
+            process.kill()
+    takers = [k for k, (_, stderr) in enumerate(outputs) if "taking over the stale lock" in stderr]
+    assert len(takers) == 1 and "node-b" in outputs[takers[0]][1]
+    # Each process names the runs it finished; each run's mark names the process that did.
+    done = [done_runs(first_stdout)] + [done_runs(stdout) for stdout, _ in outputs]
+    assert done[0] == {"vision_only-seed0"}
+    assert "vision_action-seed0" in done[1 + takers[0]]
+    settings = json.loads((out / "suite.json").read_text())
+    names = {run.name for run in suite.distinct(suite.plan(settings, out))}
+    assert len(names) == 4
+    assert done[1] and done[2] and not done[1] & done[2] and not done[0] & (done[1] | done[2])
+    assert done[0] | done[1] | done[2] == names
+    steps = json.loads((straight / "runs" / "vision_action-seed0" / "config.json").read_text())
+    steps = steps["train"]["steps"]
+    for process, runs in zip([first, *pair], done, strict=True):
+        for name in runs:
+            mark = json.loads((out / "runs" / name / suite.DONE).read_text())
+            assert (mark["pid"], mark["host"]) == (process.process.pid, socket.gethostname())
+            # Trained once, by that process: every step logged once, none redone.
+            assert trained_steps(out / "runs" / name) == list(range(1, steps + 1))
+            assert not (out / "runs" / name / "metrics.orphaned.jsonl").exists()
+    assert json.loads((out / "report" / "tables.json").read_text())["missing"] == []
+    assert report_files(out) == report_files(straight)
 
 
 def test_a_run_with_no_intact_checkpoint_stops_the_suite_with_one_error_line(straight, tmp_path):
