@@ -2,8 +2,10 @@
 region and per-trial scores against independent computations, and prediction without future
 frames."""
 
+import contextlib
 import csv
 import errno
+import io
 import json
 import os
 import pathlib
@@ -45,10 +47,19 @@ def trained(tiny_run) -> pathlib.Path:
 
 
 @pytest.fixture(scope="module")
-def evaluated(trained) -> tuple[pathlib.Path, dict]:
-    assert load_cli("evaluate").main(["--workdir", str(trained)]) == 0
+def evaluation(trained) -> tuple[pathlib.Path, dict, str]:
+    """evaluate.py on the trained run, into its default folder: the folder, its metrics.json
+    and what it printed (the files' tests and the printed table's test share one evaluation)."""
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert load_cli("evaluate").main(["--workdir", str(trained)]) == 0
     out = trained / "eval"
-    return out, json.loads((out / "metrics.json").read_text())
+    return out, json.loads((out / "metrics.json").read_text()), printed.getvalue()
+
+
+@pytest.fixture(scope="module")
+def evaluated(evaluation) -> tuple[pathlib.Path, dict]:
+    return evaluation[:2]
 
 
 @pytest.fixture(scope="module")
@@ -83,9 +94,8 @@ def test_evaluate_writes_every_file_with_finite_numbers(evaluated):
     )
 
 
-def test_the_printed_table_compares_model_and_copy_last_frame(trained, capsys):
-    assert load_cli("evaluate").main(["--workdir", str(trained), "--out", str(trained / "x")]) == 0
-    printed = capsys.readouterr().out
+def test_the_printed_table_compares_model_and_copy_last_frame(evaluation):
+    _, _, printed = evaluation
     for method in ("model", "copy_last_frame", "shuffled_action"):
         assert method in printed
     header = next(line for line in printed.splitlines() if "PSNR" in line)
