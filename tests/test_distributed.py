@@ -14,7 +14,6 @@ import argparse
 import json
 import os
 import pathlib
-import shutil
 import socket
 import subprocess
 import sys
@@ -105,17 +104,6 @@ def finish(processes: dict, tmp: pathlib.Path) -> dict:
     return results
 
 
-def copy_until(source: pathlib.Path, target: pathlib.Path, step: int) -> pathlib.Path:
-    """A copy of the run directory `source` without its checkpoints after `step`: resuming it
-    continues from `step`."""
-    shutil.copytree(source, target)
-    for kind in checkpoint.KINDS:
-        for folder in (target / "checkpoints" / kind).iterdir():
-            if int(folder.name) > step:
-                shutil.rmtree(folder)
-    return target
-
-
 def losses(workdir: pathlib.Path) -> list[float]:
     return [r["loss"] for r in rows(workdir)]
 
@@ -138,15 +126,24 @@ def runs(dataset, tmp_path_factory) -> dict:
     """At the same time: one process of 4 devices training on 4 and 1 of them and refusing a
     batch of 6; 2 processes x 2 devices training (flags) and evaluating (the two devices per
     process cover the 2-device mesh); 2 processes x 2 devices refusing a batch of 6 (VTJAX_*
-    variables). Then a copy of the 4-device run and of the 2-process run resume from step 2
-    on 1 device, in a process of 4 devices like the first one: JAX's compilation cache keys a
-    program by the process's device count too, so there it reuses the 1-device programs."""
+    variables). Then, in the first process once the 2-process run has ended, a copy of the
+    4-device run and of the 2-process run resume from step 2 on 1 device: there they reuse the
+    1-device programs of the run on 1 device."""
     tmp = tmp_path_factory.mktemp("runs")
     dirs = {name: tmp / name for name in ("d4", "d1", "m", "refused", "refused_m")}
+    dirs.update(r4=tmp / "r4", rm=tmp / "rm")
+    ended = [str(tmp / f"m{index}.out") for index in range(2)]
+    resumed = [
+        {
+            "argv": argv(dirs[copy], dataset, "--no-eval", train__devices=1),
+            "copies": [[str(dirs[source]), str(dirs[copy]), RESUME_AT, ended]],
+        }
+        for source, copy in (("d4", "r4"), ("m", "rm"))
+    ]
     single = [argv(dirs[f"d{n}"], dataset, "--no-eval", train__devices=n) for n in (4, 1)] + [
         argv(dirs["refused"], dataset, "--no-eval", train__batch_size=6)
     ]
-    processes = {"devices": launch(single, tmp, "devices", 4)}
+    processes = {}
     flags = ["--coordinator", f"127.0.0.1:{free_port()}", "--num-processes", "2"]
     refused_env = {
         distributed.ENV_COORDINATOR: f"127.0.0.1:{free_port()}",
@@ -158,12 +155,11 @@ def runs(dataset, tmp_path_factory) -> dict:
         env = {**refused_env, distributed.ENV_PROCESS_ID: str(index)}
         refused = argv(dirs["refused_m"], dataset, "--no-eval", train__batch_size=6)
         processes[f"refused{index}"] = launch([refused], tmp, f"refused{index}", 2, env)
+    # Last, since it waits for the others: a failed one stops the test before it.
+    processes["devices"] = launch([*single, *resumed], tmp, "devices", 4)
     results = finish(processes, tmp)
-    resumed = {"r4": copy_until(dirs["d4"], tmp / "r4", RESUME_AT)}
-    resumed["rm"] = copy_until(dirs["m"], tmp / "rm", RESUME_AT)
-    calls = [argv(path, dataset, "--no-eval", train__devices=1) for path in resumed.values()]
-    results.update(finish({"resume": launch(calls, tmp, "resume", 4)}, tmp))
-    return {"results": results, "dirs": {**dirs, **resumed}}
+    results["resume"] = results["devices"][3:]
+    return {"results": results, "dirs": dirs}
 
 
 def test_same_losses_and_validation_on_1_and_4_devices(runs):
