@@ -433,10 +433,10 @@ def test_condition_skip_reaches_the_mask_decoder_when_the_fusion_path_is_cut():
 
 def test_generated_image_paints_what_no_kernel_can_move_from_the_previous_frame():
     """Every candidate of the paper's composite is a convex mix of x_t's neighbours, so a flat
-    x_t of 0.2 can give nothing above 0.2. With `model.generated_image`, mask logits that put all weight
-    on the last candidate and an image head of bias b give sigmoid(b) at every pixel, the
-    formula, whatever x_t shows; and the mask count is N + 2. (The kernels' zero padding can
-    darken the border, never brighten it.)"""
+    x_t of 0.2 can give nothing above 0.2 (the kernels' zero padding can darken the border,
+    never brighten it). With `model.generated_image`, mask logits that put all weight on the
+    last candidate and an image head of bias b give sigmoid(b) at every pixel, the formula,
+    whatever x_t shows; and the mask count is N + 2."""
     batch = make_batch(7, steps=2)
     frame = jnp.full_like(batch["vision"][:, 0], 0.2)
     outputs = {}
