@@ -260,13 +260,7 @@ FRAMINGS = ("interaction", "wide")
 
 def planned_finger_travel(motion: dict, frames: int, fps: float) -> float:
     """How far (m) the finger's commanded profile takes it by the last frame, object aside."""
-    dt = 1.0 / (fps * SUBSTEPS)
-    s = v = 0.0
-    for step in range((frames - 1) * SUBSTEPS):
-        target, rate = finger_speed_target((step + 1) * dt, s, v, motion, fps)
-        v += float(np.clip(target - v, -rate * dt, rate * dt))
-        s += v * dt
-    return s
+    return float(finger_path(motion, frames, fps)[-1, -1, 0])
 
 
 def interaction_box(params: dict, frames: int, fps: float, variant: str) -> tuple:
@@ -392,58 +386,121 @@ def finger_speed_target(t: float, s: float, v: float, motion: dict, fps: float):
     return cruise, motion["accel"] if cruise > v else rate_down
 
 
-def simulate(params: dict, frames: int, fps: float, rng: np.random.Generator) -> dict:
-    """Integrate finger and object with SUBSTEPS per frame; per-frame arrays of the state.
-
-    Contact model: the gel indents by pen = finger - object's near surface. While pen exceeds the
-    resistance-dependent target (friction for screws, rolling resistance for balls) the object is
-    pushed along with the finger; otherwise it slides or rolls freely and decelerates (screw:
-    mu g, ball: a_roll). A ball whose finger brakes harder than a_roll therefore separates.
-    """
-    obj, motion, contact = params["object"], params["motion"], params["contact"]
-    is_ball = obj["kind"] == "ball"
+def finger_path(motion: dict, frames: int, fps: float) -> np.ndarray:
+    """The finger's commanded motion along n at every substep: `[frames, SUBSTEPS, 3]` of
+    (travelled distance s_f, speed v_f, acceleration) after each substep of (k-1, k]; frame 0,
+    the start, has none (its row is unused)."""
     dt = 1.0 / (fps * SUBSTEPS)
-    if is_ball:
-        decel, d0 = obj["a_roll"], 0.25 + 1.2 * obj["a_roll"]
-    else:
-        rolling = obj["mode"] == "roll"
-        decel = (0.15 if rolling else 1.0) * obj["mu"] * 9.81
-        d0 = (0.3 + 0.9 * obj["mu"]) * (0.6 if rolling else 1.0)
-    alpha = 0.0 if is_ball else math.radians(obj["yaw0_deg"])
-    u0 = contact["offset_mm"]
-    w_obj = (contact["gap_mm"] + near_extent_mm(obj, u0, alpha)) / 1000.0  # centre, from start
-    s_f = v_f = v_o = roll = 0.0
-    out = {k: np.zeros(frames) for k in ("s_f", "v_f", "w_obj", "pen", "alpha", "roll", "u0")}
-    jitter = rng.uniform(-0.05, 0.05, size=frames) if not is_ball else np.zeros(frames)
-    drift = rng.normal(0.0, contact["drift_mm_s"] * math.sqrt(dt), size=(frames, SUBSTEPS))
-    for k in range(frames):
-        for j in range(SUBSTEPS if k > 0 else 0):  # frame k is the state after (k-1, k]
+    path = np.zeros((frames, SUBSTEPS, 3))
+    s_f = v_f = 0.0
+    for k in range(1, frames):
+        for j in range(SUBSTEPS):
             t = ((k - 1) * SUBSTEPS + j + 1) * dt
             target, rate = finger_speed_target(t, s_f, v_f, motion, fps)
             v_new = v_f + float(np.clip(target - v_f, -rate * dt, rate * dt))
             accel, v_f = (v_new - v_f) / dt, v_new
             s_f += v_f * dt
-            v_o = max(0.0, v_o - decel * dt)
-            w_prev = w_obj
-            w_obj += v_o * dt
-            near = near_extent_mm(obj, u0, alpha) / 1000.0
-            d_target = max(0.1, d0 + 0.3 * max(accel, 0.0) + jitter[k]) / 1000.0
-            if s_f - (w_obj - near) > d_target:
-                w_obj = s_f + near - d_target
-                v_o = max(v_o, v_f)
-                u0 += drift[k, j]
-                if not is_ball and alpha != 0.0:
-                    # Pushed at one end, the screw turns flush (faster on low friction) about
-                    # its contact point: the nearest surface stays where the finger holds it.
-                    step = (0.3 / obj["mu"]) * v_f * dt / (obj["length_mm"] / 2000.0)
-                    alpha = math.copysign(max(0.0, abs(alpha) - step), alpha)
-                    w_obj += near_extent_mm(obj, u0, alpha) / 1000.0 - near
-            if is_ball or obj["mode"] == "roll":
-                roll += (w_obj - w_prev) / (obj["radius_mm"] / 1000.0)
-        near = near_extent_mm(obj, u0, alpha) / 1000.0
-        out["s_f"][k], out["v_f"][k], out["w_obj"][k] = s_f, v_f, w_obj
-        out["pen"][k] = max(0.0, s_f - (w_obj - near)) * 1000.0
-        out["alpha"][k], out["roll"][k], out["u0"][k] = alpha, roll, u0
+            path[k, j] = s_f, v_f, accel
+    return path
+
+
+def contact_noise(params: dict, frames: int, fps: float, rng: np.random.Generator) -> tuple:
+    """The dynamics stream's draws for `frames` frames: per-frame stick-slip jitter of the
+    screw's indentation target `[frames]` (mm; zeros for balls, drawing nothing) and the
+    lateral drift of the contact point per substep `[frames, SUBSTEPS]` (mm)."""
+    dt = 1.0 / (fps * SUBSTEPS)
+    is_ball = params["object"]["kind"] == "ball"
+    jitter = rng.uniform(-0.05, 0.05, size=frames) if not is_ball else np.zeros(frames)
+    sigma = params["contact"]["drift_mm_s"] * math.sqrt(dt)
+    drift = rng.normal(0.0, sigma, size=(frames, SUBSTEPS))
+    return jitter, drift
+
+
+class Push:
+    """The object's state against the gel while the finger moves along n (`simulate`'s contact
+    model): its centre's distance w_obj (m) from the gel face's start, speed v_o, the contact
+    point's offset u0 across the gel (mm), the screw's yaw alpha and the rolling angle."""
+
+    def __init__(self, params: dict):
+        obj, contact = params["object"], params["contact"]
+        self.obj = obj
+        self.is_ball = obj["kind"] == "ball"
+        if self.is_ball:
+            self.decel, self.d0 = obj["a_roll"], 0.25 + 1.2 * obj["a_roll"]
+        else:
+            rolling = obj["mode"] == "roll"
+            self.decel = (0.15 if rolling else 1.0) * obj["mu"] * 9.81
+            self.d0 = (0.3 + 0.9 * obj["mu"]) * (0.6 if rolling else 1.0)
+        self.rolls = self.is_ball or obj["mode"] == "roll"
+        self.alpha = 0.0 if self.is_ball else math.radians(obj["yaw0_deg"])
+        self.u0 = contact["offset_mm"]
+        self.w_obj = (contact["gap_mm"] + near_extent_mm(obj, self.u0, self.alpha)) / 1000.0
+        self.v_o = self.roll = 0.0
+
+    def substep(
+        self, s_f, v_f, accel, dt: float, jitter: float, drift: float, touching: bool = True
+    ) -> None:
+        """Advance by one substep of length dt with the finger at s_f (m along n), speed v_f and
+        acceleration accel; `jitter` (mm) and `drift` (mm) are this substep's draws. Without
+        `touching` (a finger moved off the object, `vtjax.control.world`) the object moves
+        freely."""
+        obj = self.obj
+        self.v_o = max(0.0, self.v_o - self.decel * dt)
+        w_prev = self.w_obj
+        self.w_obj += self.v_o * dt
+        near = near_extent_mm(obj, self.u0, self.alpha) / 1000.0 if touching else 0.0
+        d_target = max(0.1, self.d0 + 0.3 * max(accel, 0.0) + jitter) / 1000.0
+        if touching and s_f - (self.w_obj - near) > d_target:
+            self.w_obj = s_f + near - d_target
+            self.v_o = max(self.v_o, v_f)
+            self.u0 += drift
+            if not self.is_ball and self.alpha != 0.0:
+                # Pushed at one end, the screw turns flush (faster on low friction) about
+                # its contact point: the nearest surface stays where the finger holds it.
+                step = (0.3 / obj["mu"]) * v_f * dt / (obj["length_mm"] / 2000.0)
+                self.alpha = math.copysign(max(0.0, abs(self.alpha) - step), self.alpha)
+                self.w_obj += near_extent_mm(obj, self.u0, self.alpha) / 1000.0 - near
+        if self.rolls:
+            self.roll += (self.w_obj - w_prev) / (obj["radius_mm"] / 1000.0)
+
+    def indentation_mm(self, s_f: float, touching: bool = True) -> float:
+        """The gel's indentation (mm) with the finger at s_f (0 when not `touching`)."""
+        if not touching:
+            return 0.0
+        near = near_extent_mm(self.obj, self.u0, self.alpha) / 1000.0
+        return max(0.0, s_f - (self.w_obj - near)) * 1000.0
+
+
+SIM_KEYS = ("s_f", "v_f", "w_obj", "pen", "alpha", "roll", "u0")
+
+
+def record(out: dict, k: int, push: Push, s_f, v_f, touching: bool = True) -> None:
+    """Store frame k of `simulate`'s per-frame arrays (`SIM_KEYS`, [T] each) in place."""
+    out["s_f"][k], out["v_f"][k], out["w_obj"][k] = s_f, v_f, push.w_obj
+    out["pen"][k] = push.indentation_mm(s_f, touching)
+    out["alpha"][k], out["roll"][k], out["u0"][k] = push.alpha, push.roll, push.u0
+
+
+def simulate(params: dict, frames: int, fps: float, rng: np.random.Generator) -> dict:
+    """Integrate finger and object with SUBSTEPS per frame; per-frame arrays of the state.
+
+    Contact model (`Push`): the gel indents by pen = finger - object's near surface. While pen
+    exceeds the resistance-dependent target (friction for screws, rolling resistance for balls)
+    the object is pushed along with the finger; otherwise it slides or rolls freely and
+    decelerates (screw: mu g, ball: a_roll). A ball whose finger brakes harder than a_roll
+    therefore separates. The finger follows `finger_path`.
+    """
+    dt = 1.0 / (fps * SUBSTEPS)
+    jitter, drift = contact_noise(params, frames, fps, rng)
+    path = finger_path(params["motion"], frames, fps)
+    push = Push(params)
+    out = {k: np.zeros(frames) for k in SIM_KEYS}
+    s_f = v_f = 0.0
+    for k in range(frames):
+        for j in range(SUBSTEPS if k > 0 else 0):  # frame k is the state after (k-1, k]
+            s_f, v_f, accel = path[k, j]
+            push.substep(s_f, v_f, accel, dt, jitter[k], drift[k, j])
+        record(out, k, push, s_f, v_f)
     out["contact"] = out["pen"] >= CONTACT_MM
     return out
 
@@ -464,9 +521,18 @@ def object_centre_v_mm(params: dict) -> float:
     return obj["radius_mm"] - gel_centre_z(params) * 1000.0
 
 
-def kinematics(params: dict, sim: dict, rng: np.random.Generator) -> dict:
-    """World poses per frame: DIGIT body centre [T, 3], object centre [T, 3], object yaw and roll
-    [T], the TCP pose actions [T, 6] (x, y, z, rotvec) with encoder noise, and the axes n, u."""
+def encoder_noise(rng: np.random.Generator, frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """The TCP readings' encoder noise `[frames, 3]` of the position (m) and the rotation vector
+    (rad), drawn in this order after the dynamics."""
+    return rng.normal(0.0, 1e-5, size=(frames, 3)), rng.normal(0.0, 1e-4, size=(frames, 3))
+
+
+def poses(params: dict, sim: dict) -> dict:
+    """Noise-free world poses per frame of a simulated state: DIGIT body centre [T, 3], object
+    centre [T, 3], object yaw and roll [T], TCP position and rotation vector [T, 3], the axes n,
+    u. `sim["lateral"]` [T] (m along u), where present, moves the finger off its start line
+    (`vtjax.control.world`; the generator's finger never leaves it, and u0 is then the
+    object's offset from the gel centre)."""
     n, u, psi = push_axes(params["axis"], params["direction"])
     frames = len(sim["s_f"])
     z_gel = gel_centre_z(params)
@@ -475,25 +541,29 @@ def kinematics(params: dict, sim: dict, rng: np.random.Generator) -> dict:
     face = start + BODY_HALF[0] * n
     obj_z = params["object"]["radius_mm"] / 1000.0
     centre = face + sim["w_obj"][:, None] * n + (sim["u0"][:, None] / 1000.0) * u
+    if "lateral" in sim:
+        body = body + sim["lateral"][:, None] * u
+        centre = centre + sim["lateral"][:, None] * u
     centre[:, 2] = obj_z
     # Screw axis direction in the world: u turned by alpha towards n (a ball reports the same).
     axis = np.cos(sim["alpha"])[:, None] * u + np.sin(sim["alpha"])[:, None] * n
-    obj_yaw = np.arctan2(axis[:, 1], axis[:, 0])
-    tcp = body + np.array([0.0, 0.0, TCP_ABOVE_GEL])
-    rot = np.tile(tool_rotvec(psi), (frames, 1))
-    actions = np.concatenate(
-        [
-            tcp + rng.normal(0.0, 1e-5, size=tcp.shape),
-            rot + rng.normal(0.0, 1e-4, size=rot.shape),
-        ],
-        axis=1,
-    )
     return {
         "body": body,
         "centre": centre,
-        "obj_yaw": obj_yaw,
+        "obj_yaw": np.arctan2(axis[:, 1], axis[:, 0]),
         "roll": sim["roll"],
-        "actions": actions,
+        "tcp": body + np.array([0.0, 0.0, TCP_ABOVE_GEL]),
+        "rotvec": np.tile(tool_rotvec(psi), (frames, 1)),
         "n": n,
         "u": u,
     }
+
+
+def kinematics(params: dict, sim: dict, rng: np.random.Generator) -> dict:
+    """World poses per frame (`poses`, without the TCP entries) and the TCP pose actions [T, 6]
+    (x, y, z, rotvec) with encoder noise."""
+    out = poses(params, sim)
+    noise_tcp, noise_rot = encoder_noise(rng, len(sim["s_f"]))
+    tcp, rot = out.pop("tcp"), out.pop("rotvec")
+    out["actions"] = np.concatenate([tcp + noise_tcp, rot + noise_rot], axis=1)
+    return out

@@ -1,0 +1,1 @@
+"""Visual-foresight model-predictive control with vtjax's predictors (docs/control.md)."""
