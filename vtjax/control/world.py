@@ -19,6 +19,7 @@ clipped to `MAX_SPEED` per axis and to the workspace (`synth_physics.WORKSPACE_X
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -155,14 +156,51 @@ class PushWorld:
         """Move the DIGIT by `displacement` `[2]` (m in world x, y) over one frame, clipped to
         `MAX_SPEED` and the workspace; the next observation, the true state and the clipping."""
         clip = self.clip(displacement)
+        return (
+            *self._advance(self._uniform_path(clip.executed, self.s_f, self.v_f, self.lateral)),
+            clip,
+        )
+
+    def _uniform_path(self, executed, s_f: float, v_f: float, lateral: float) -> list[tuple]:
+        """The substeps (s_f, v_f, accel, lateral) of a frame at constant velocity moving the
+        finger by `executed` `[2]` (m), with the frame's mean acceleration."""
         n, u = self.axes
-        along, across = float(clip.executed @ n[:2]), float(clip.executed @ u[:2])
+        along, across = float(executed @ n[:2]), float(executed @ u[:2])
         v_new = along * self.fps
-        accel = (v_new - self.v_f) * self.fps  # the frame's mean acceleration
-        s0, l0 = self.s_f, self.lateral
+        accel = (v_new - v_f) * self.fps
         fractions = np.arange(1, physics.SUBSTEPS + 1) / physics.SUBSTEPS
-        path = [(s0 + along * f, v_new, accel, l0 + across * f) for f in fractions]
-        return (*self._advance(path), clip)
+        return [(s_f + along * f, v_new, accel, lateral + across * f) for f in fractions]
+
+    def predict_centres(self, plans) -> np.ndarray:
+        """The true world as a model: object centres `[K, H, 3]` (m) after each step of plans
+        `[K, H, 2]` from the current state, each command clipped as `step` clips it, with the
+        episode's own dynamics draws; physics only (nothing rendered), the world unchanged."""
+        plans = np.asarray(plans, dtype=np.float64)
+        n, u = self.axes
+        limit = MAX_SPEED / self.fps
+        lo, hi = np.array([w[0] for w in WORKSPACE]), np.array([w[1] for w in WORKSPACE])
+        start = self.finger()[:2] - self.s_f * n[:2] - self.lateral * u[:2]
+        out = np.zeros((*plans.shape[:2], 3))
+        for i, plan in enumerate(plans):
+            push = copy.copy(self.push)
+            s_f, v_f, lateral = self.s_f, self.v_f, self.lateral
+            for h, command in enumerate(plan[: self.steps_left]):
+                here = start + s_f * n[:2] + lateral * u[:2]
+                executed = np.clip(here + np.clip(command, -limit, limit), lo, hi) - here
+                path = self._uniform_path(executed, s_f, v_f, lateral)
+                self._move(push, self.k + 1 + h, path, lateral)
+                s_f, v_f, _, lateral = path[-1]
+                out[i, h] = self._centre(push, lateral)
+            out[i, len(plan[: self.steps_left]) :] = out[i, len(plan[: self.steps_left]) - 1]
+        return out
+
+    def _centre(self, push: physics.Push, lateral: float) -> np.ndarray:
+        """The object centre `[3]` of a contact state, as `synth_physics.poses` places it."""
+        n, u = self.axes
+        face = np.array([*self.params["start"], 0.0]) + physics.BODY_HALF[0] * n
+        centre = face + push.w_obj * n + (push.u0 / 1000.0) * u + lateral * u
+        centre[2] = self.params["object"]["radius_mm"] / 1000.0
+        return centre
 
     def follow(self, path) -> tuple[Observation, State]:
         """Move the finger along the push through one frame's substeps `[SUBSTEPS, 3]` of
@@ -201,11 +239,11 @@ class PushWorld:
         """`synth_physics.poses` of every frame so far (later frames hold zeros)."""
         return physics.poses(self.params, self.sim)
 
-    def touching(self, s_f: float) -> bool:
-        """Whether the gel face can touch the object: the face has not passed the object's
-        centre, and the object lies across the face (a ball's centre within the housing's
-        half width, a screw crossing the gel)."""
-        push = self.push
+    @staticmethod
+    def touching(push: physics.Push, s_f: float) -> bool:
+        """Whether the gel face at s_f can touch the object of `push`: the face has not passed
+        the object's centre, and the object lies across the face (a ball's centre within the
+        housing's half width, a screw crossing the gel)."""
         if s_f >= push.w_obj:
             return False
         if push.is_ball:
@@ -269,6 +307,17 @@ class PushWorld:
     # ----------------------------------------------------------------------------------------
     # Internals
 
+    def _move(self, push: physics.Push, k: int, path, lateral: float) -> bool:
+        """Advance `push` through frame k's substeps (s_f, v_f, accel, lateral) from the finger's
+        `lateral` offset; whether the gel face touched the object at the last substep."""
+        touching = True
+        for j, (s_f, v_f, accel, offset) in enumerate(path):
+            push.u0 -= (offset - lateral) * 1000.0  # the gel slides across the object
+            lateral = offset
+            touching = self.touching(push, s_f)
+            push.substep(s_f, v_f, accel, self.dt, self.jitter[k], self.drift[k, j], touching)
+        return touching
+
     def _advance(self, path) -> tuple[Observation, State]:
         if self.k >= self.frames - 1:
             raise ValueError(
@@ -276,14 +325,8 @@ class PushWorld:
                 "with more frames"
             )
         self.k += 1
-        k = self.k
-        touching = True
-        for j, (s_f, v_f, accel, lateral) in enumerate(path):
-            self.push.u0 -= (lateral - self.lateral) * 1000.0  # the gel slides across
-            self.lateral = lateral
-            touching = self.touching(s_f)
-            self.push.substep(s_f, v_f, accel, self.dt, self.jitter[k], self.drift[k, j], touching)
-            self.s_f, self.v_f = s_f, v_f
+        touching = self._move(self.push, self.k, path, self.lateral)
+        self.s_f, self.v_f, _, self.lateral = path[-1]
         self._record(touching)
         return self._observe(), self.state()
 

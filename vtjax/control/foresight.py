@@ -1,0 +1,155 @@
+"""A trained vision predictor as the planner's model: K candidate action sequences rolled out
+from the current context in one jitted `jax.vmap` (docs/control.md, "The model").
+
+The window the model sees is C context frames (the last C observations; at the start of an
+episode frame 0 repeated, the finger at rest) followed by H planned steps. Its actions are the
+TCP poses of the context and the planned poses (the last observed pose plus the cumulated
+planned displacements in x, y; z and rotation held), turned into the run's action features
+(`data.action_features`) and normalised with the run's statistics, as in training. The touch
+input, ground truth in training, is unknown in the future: the last observed tactile frame is
+held over the planned steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vtjax import compiler, data, rollout
+from vtjax import run as run_lib
+from vtjax.config import Config
+from vtjax.control import costs
+
+COSTS = ("pixel", "image")
+
+
+class ModelError(ValueError):
+    """A run that cannot plan (no action input, another target); the message says why."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Foresight:
+    """A trained run opened for planning: its parameters, config and action statistics."""
+
+    params: Any
+    config: Config
+    stats: data.ActionStats
+    workdir: pathlib.Path
+
+    @property
+    def context_frames(self) -> int:
+        return self.config.train.context_frames
+
+    @property
+    def condition(self) -> str:
+        return self.config.model.condition
+
+
+def open_model(workdir: str | pathlib.Path) -> Foresight:
+    """The best checkpoint of a run, checked to be a vision predictor with an action input."""
+    workdir = pathlib.Path(workdir)
+    if not workdir.is_dir():
+        raise FileNotFoundError(f"--workdir {workdir}: no such folder; pass a trained run")
+    params, config, meta, _ = run_lib.restore_best(workdir)
+    model = config.model
+    if not model.use_action:
+        raise ModelError(
+            f"{workdir}/config.json: model.use_action is false, so the model cannot tell one "
+            "action sequence from another; plan with a run trained with model.use_action=true"
+        )
+    if model.target != "vision":
+        raise ModelError(
+            f"{workdir}/config.json: model.target is {model.target!r}; planning predicts the "
+            "designated pixel in vision: use a run with model.target=vision"
+        )
+    if model.action_dim != 6:
+        raise ModelError(f"{workdir}/config.json: model.action_dim {model.action_dim}, not 6")
+    stats = data.ActionStats.from_dict(meta["action_stats"])
+    return Foresight(params, config, stats, workdir)
+
+
+def action_features(poses: jax.Array, form: str, mean, std) -> jax.Array:
+    """`data.normalize_actions` in jax: poses `[T, 6]` -> normalised features `[T, 6]`."""
+    if form == "displacement":
+        poses = jnp.concatenate([jnp.zeros_like(poses[:1]), jnp.diff(poses, axis=0)])
+    return (poses - mean) / std
+
+
+def plan_rollout(params, config: Config, form: str, mean, std, context: dict, plan: jax.Array):
+    """One candidate: predicted frames `[H, S, S, 3]`, kernels `[H, k, k, N]` and masks
+    `[H, S, S, N + 1]` of the H planned steps from `context` (vision and tactile `[C, S, S, 3]`
+    in [0, 1], pose `[C, 6]`) under plan `[H, 2]` (m per step in x, y)."""
+    c, h = context["pose"].shape[0], plan.shape[0]
+    steps = jnp.concatenate([plan, jnp.zeros((h, 4), plan.dtype)], axis=1)
+    future = context["pose"][-1] + jnp.cumsum(steps, axis=0)
+    actions = action_features(jnp.concatenate([context["pose"], future]), form, mean, std)
+    vision = context["vision"]
+    batch = {
+        "vision": jnp.concatenate([vision, jnp.zeros((h, *vision.shape[1:]), vision.dtype)])[None],
+        "action": actions[None],
+    }
+    if config.model.condition == "tactile":
+        held = jnp.broadcast_to(context["tactile"][-1], (h, *vision.shape[1:]))
+        batch["tactile"] = jnp.concatenate([context["tactile"], held])[None]
+    predictions, aux = rollout.rollout(params, config, batch, context_frames=c, return_aux=True)
+    return predictions[0, c - 1 :], aux["kernels"][0, c - 1 :], aux["masks"][0, c - 1 :]
+
+
+def score(
+    params,
+    config: Config,
+    form: str,
+    cost: str,
+    mean,
+    std,
+    context: dict,
+    plans: jax.Array,
+    target: dict,
+    prior: dict,
+):
+    """Scores K candidate plans `[K, H, 2]` in one `jax.vmap` of `plan_rollout`.
+
+    target: "prob" `[S, S]` (the designated pixel's distribution now), "goal" `[2]` (goal
+    pixel), "goal_image" `[S, S, 3]` in [0, 1]. prior: "previous" `[2]`, "max_step",
+    "magnitude", "smoothness" (`costs.prior_cost`). Returns costs `[K]` (the `cost` term plus the
+    prior) and the best candidate's index, predicted frames `[H, S, S, 3]` and designated-pixel
+    distributions `[H, S, S]`."""
+
+    def one(plan):
+        predictions, kernels, masks = plan_rollout(params, config, form, mean, std, context, plan)
+
+        def carry(prob, step):
+            prob = costs.propagate_pixel(prob[None], step[0][None], step[1][None])[0]
+            return prob, prob
+
+        _, probs = jax.lax.scan(carry, target["prob"], (kernels, masks))
+        if cost == "pixel":
+            value = costs.pixel_cost(probs, target["goal"])
+        else:
+            value = costs.goal_image_cost(predictions, target["goal_image"])
+        return value, predictions, probs
+
+    values, predictions, probs = jax.vmap(one)(plans)
+    values = values + costs.prior_cost(
+        plans, prior["previous"], prior["max_step"], prior["magnitude"], prior["smoothness"]
+    )
+    best = jnp.argmin(values)
+    return values, best, predictions[best], probs[best]
+
+
+jit_score = compiler.jit(score, static_argnames=("config", "form", "cost"))
+"""Jitted `score`: compiles once per config, cost and shapes (one benchmark run)."""
+
+
+def as_context(frames: list) -> dict:
+    """The last C observations (a list of `world.Observation`) as float32 arrays."""
+    return {
+        "vision": np.stack([o.vision for o in frames]).astype(np.float32) / 255.0,
+        "tactile": np.stack([o.tactile for o in frames]).astype(np.float32) / 255.0,
+        "pose": np.stack([o.pose for o in frames]).astype(np.float32),
+    }
