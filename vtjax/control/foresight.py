@@ -13,6 +13,7 @@ held over the planned steps.
 from __future__ import annotations
 
 import dataclasses
+import json
 import pathlib
 from typing import Any
 
@@ -21,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vtjax import compiler, data, rollout
+from vtjax import config as config_lib
 from vtjax import run as run_lib
 from vtjax.config import Config
 from vtjax.control import costs
@@ -55,7 +57,17 @@ def open_model(workdir: str | pathlib.Path) -> Foresight:
     workdir = pathlib.Path(workdir)
     if not workdir.is_dir():
         raise FileNotFoundError(f"--workdir {workdir}: no such folder; pass a trained run")
+    saved = workdir / "config.json"
+    if saved.is_file():  # checked before anything is restored
+        check_model(config_lib.from_saved(json.loads(saved.read_text())), workdir)
     params, config, meta, _ = run_lib.restore_best(workdir)
+    check_model(config, workdir)
+    stats = data.ActionStats.from_dict(meta["action_stats"])
+    return Foresight(params, config, stats, workdir)
+
+
+def check_model(config: Config, workdir: pathlib.Path) -> None:
+    """ModelError unless the run predicts vision from an action input of 6 pose dimensions."""
     model = config.model
     if not model.use_action:
         raise ModelError(
@@ -68,9 +80,10 @@ def open_model(workdir: str | pathlib.Path) -> Foresight:
             "designated pixel in vision: use a run with model.target=vision"
         )
     if model.action_dim != 6:
-        raise ModelError(f"{workdir}/config.json: model.action_dim {model.action_dim}, not 6")
-    stats = data.ActionStats.from_dict(meta["action_stats"])
-    return Foresight(params, config, stats, workdir)
+        raise ModelError(
+            f"{workdir}/config.json: model.action_dim is {model.action_dim}; the world's TCP "
+            "pose has 6 dimensions (x, y, z, rotation vector)"
+        )
 
 
 def action_features(poses: jax.Array, form: str, mean, std) -> jax.Array:

@@ -128,6 +128,7 @@ class PushWorld:
         if overrides:
             params = synth.merge(params, overrides)
         self.params = params
+        self._axes = physics.push_axes(params["axis"], params["direction"])[:2]
         # The dynamics stream's draws in the generator's order: contact noise, then encoder noise.
         self.jitter, self.drift = physics.contact_noise(params, self.frames, self.fps, streams[1])
         self.encoder = physics.encoder_noise(streams[1], self.frames)
@@ -214,8 +215,7 @@ class PushWorld:
     @property
     def axes(self) -> tuple[np.ndarray, np.ndarray]:
         """The push direction n and the gel's horizontal axis u, `[3]` each."""
-        n, u, _ = physics.push_axes(self.params["axis"], self.params["direction"])
-        return n, u
+        return self._axes
 
     def finger(self) -> np.ndarray:
         """The DIGIT's centre `[3]` now (m)."""
