@@ -14,7 +14,8 @@ LAYERS = (
     "evaluation ablations scores attribution explain metric_registry reports stats tensorboard "
     "prediction",
     "training convert data.__main__",
-    "suite ceilings",
+    "suite ceilings control control.__main__ control.benchmark control.cem control.costs "
+    "control.foresight control.planners control.world",
 )
 LAYER = {name: level for level, names in enumerate(LAYERS) for name in names.split()}
 
@@ -48,7 +49,7 @@ def test_every_module_has_a_layer_and_no_import_points_up():
     upward = []
     for path in sorted((ROOT / "vtjax").rglob("*.py")):
         name = module_name(path)
-        if not name or name.startswith("control"):  # the package root; a sibling's package
+        if not name:  # the package root
             continue
         assert name in LAYER, f"vtjax.{name} is in no layer of docs/architecture.md"
         for dependency in imported(path, name):
