@@ -20,15 +20,10 @@ import sys
 import tempfile
 import time
 
-import numpy as np
-
-from vtjax import checkpoint, data
 from vtjax import config as config_lib
-from vtjax import state as state_lib
 from vtjax.control import cem, foresight
 from vtjax.control import planners as planners_lib
 from vtjax.control import world as world_lib
-from vtjax.data import synth
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -39,17 +34,7 @@ def untrained(folder: pathlib.Path, size: int, width: float) -> pathlib.Path:
         ROOT / "configs" / "quickstart.json",
         [f"data.image_size={size}", f"model.width={width}"],
     )
-    stats = data.ActionStats(
-        np.zeros(6, np.float32),
-        np.full(6, 1e-3, np.float32),
-        tuple(synth.ACTION_NAMES),
-        "displacement",
-    )
-    meta = {"step": 0, "config": config_lib.to_dict(config), "action_stats": stats.to_dict()}
-    with checkpoint.Checkpoints(folder) as checkpoints:
-        checkpoints.save("latest", 0, state_lib.init_state(config), meta)
-    (folder / "config.json").write_text(json.dumps(config_lib.to_dict(config)))
-    return folder
+    return foresight.write_untrained_run(folder, config)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,9 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vtjax import checkpoint, data, rollout
 from vtjax import config as config_lib
-from vtjax import state as state_lib
+from vtjax import rollout
 from vtjax.control import benchmark, cem, costs, foresight
 from vtjax.control import planners as planners_lib
 from vtjax.control import world as world_lib
@@ -175,17 +174,7 @@ def untrained_run(folder: pathlib.Path, **model) -> pathlib.Path:
         pathlib.Path(__file__).resolve().parent.parent / "configs" / "quickstart.json",
         [f"{k}={json.dumps(v)}" for k, v in values.items()],
     )
-    stats = data.ActionStats(
-        np.zeros(6, np.float32),
-        np.full(6, 1e-3, np.float32),
-        tuple(synth.ACTION_NAMES),
-        "displacement",
-    )
-    meta = {"step": 0, "config": config_lib.to_dict(config), "action_stats": stats.to_dict()}
-    with checkpoint.Checkpoints(folder) as checkpoints:
-        checkpoints.save("latest", 0, state_lib.init_state(config), meta)
-    (folder / "config.json").write_text(json.dumps(config_lib.to_dict(config)))
-    return folder
+    return foresight.write_untrained_run(folder, config)
 
 
 @pytest.fixture(scope="module")

@@ -240,11 +240,24 @@ def gif_panel_names(config: Config) -> list[str]:
     return names + ([] if condition == "none" else [f"{condition}: input"])
 
 
+def labelled_row(tiles: list[np.ndarray], labels: list[str]) -> np.ndarray:
+    """Equal uint8 tiles `[h, w, 3]` side by side under a `GIF_HEADER`-pixel strip with one
+    label per tile: `[GIF_HEADER + h, n w, 3]`, one frame of a GIF."""
+    import cv2
+
+    width = tiles[0].shape[1]
+    header = np.zeros((GIF_HEADER, width * len(tiles), 3), np.uint8)
+    for i, label in enumerate(labels):
+        position = (i * width + 2, GIF_HEADER - 4)
+        font, white = cv2.FONT_HERSHEY_SIMPLEX, (255, 255, 255)
+        cv2.putText(header, label, position, font, 0.3, white, 1, cv2.LINE_AA)
+    return np.concatenate([header, np.concatenate(tiles, axis=1)], axis=0)
+
+
 def sample_frames(sample: dict, config: Config) -> list[np.ndarray]:
     """GIF frames for steps 1..T-1: ground truth | prediction | |error| ×4 | the condition frame
     fed for that step (models with a condition), enlarged by `to_uint8`, side by side under a
     `GIF_HEADER`-pixel strip of labels (`gif_panel_names`) and the step."""
-    import cv2
 
     names = gif_panel_names(config)
     frames = []
@@ -255,21 +268,8 @@ def sample_frames(sample: dict, config: Config) -> list[np.ndarray]:
         if "condition" in sample:
             panels.append(sample["condition"][k])
         tiles = [to_uint8(panel) for panel in panels]
-        width = tiles[0].shape[1]
-        header = np.zeros((GIF_HEADER, width * len(tiles), 3), np.uint8)
-        for i, name in enumerate(names):
-            label = f"{name} t+{k + 1}" if i == 0 else name
-            cv2.putText(
-                header,
-                label,
-                (i * width + 2, GIF_HEADER - 4),
-                cv2.FONT_HERSHEY_SIMPLEX,
-                0.3,
-                (255, 255, 255),
-                1,
-                cv2.LINE_AA,
-            )
-        frames.append(np.concatenate([header, np.concatenate(tiles, axis=1)], axis=0))
+        labels = [f"{names[0]} t+{k + 1}", *names[1:]]
+        frames.append(labelled_row(tiles, labels))
     return frames
 
 

@@ -223,21 +223,8 @@ def episode_frames(episode: dict) -> list[np.ndarray]:
         scale = tiles[0].shape[0] / real.shape[0]
         r, c = ((goal.pixel + 0.5) * scale).round().astype(int)
         cv2.drawMarker(tiles[0], (int(c), int(r)), (255, 0, 0), cv2.MARKER_CROSS, 9, 1)
-        width = tiles[0].shape[1]
-        header = np.zeros((reports.GIF_HEADER, width * len(tiles), 3), np.uint8)
-        for i, name in enumerate(names):
-            label = f"{name} {t} {episode['distance_mm'][t]:.0f}mm" if i == 0 else name
-            cv2.putText(
-                header,
-                label,
-                (i * width + 2, reports.GIF_HEADER - 4),
-                cv2.FONT_HERSHEY_SIMPLEX,
-                0.3,
-                (255, 255, 255),
-                1,
-                cv2.LINE_AA,
-            )
-        out.append(np.concatenate([header, np.concatenate(tiles, axis=1)], axis=0))
+        labels = [f"{names[0]} {t} {episode['distance_mm'][t]:.0f}mm", *names[1:]]
+        out.append(reports.labelled_row(tiles, labels))
     return out
 
 

@@ -21,11 +21,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vtjax import compiler, data, rollout
+from vtjax import checkpoint, compiler, data, rollout
 from vtjax import config as config_lib
 from vtjax import run as run_lib
+from vtjax import state as state_lib
 from vtjax.config import Config
 from vtjax.control import costs
+from vtjax.data import synth
 from vtjax.errors import VtjaxError
 
 COSTS = ("pixel", "image")
@@ -51,6 +53,23 @@ class Foresight:
     @property
     def condition(self) -> str:
         return self.config.model.condition
+
+
+def write_untrained_run(folder: pathlib.Path, config: Config) -> pathlib.Path:
+    """A run directory holding a fresh, untrained checkpoint of `config` with neutral action
+    statistics (mean 0, scale 1 mm of displacement): a model to time the planner with, or to
+    test it on, without training one."""
+    stats = data.ActionStats(
+        np.zeros(6, np.float32),
+        np.full(6, 1e-3, np.float32),
+        tuple(synth.ACTION_NAMES),
+        "displacement",
+    )
+    meta = {"step": 0, "config": config_lib.to_dict(config), "action_stats": stats.to_dict()}
+    with checkpoint.Checkpoints(folder) as checkpoints:
+        checkpoints.save("latest", 0, state_lib.init_state(config), meta)
+    (folder / "config.json").write_text(json.dumps(config_lib.to_dict(config)))
+    return folder
 
 
 def open_model(workdir: str | pathlib.Path) -> Foresight:
