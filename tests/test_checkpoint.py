@@ -187,6 +187,17 @@ def test_meta_and_restore_return_what_was_saved_without_the_checksum(run):
 
 # In a process of 2 CPU devices: a state saved from device 1, restored from shapes alone (what
 # evaluation without a mesh passes), prints the devices its arrays landed on.
+def run_child(script: str, folder: pathlib.Path, env: dict | None = None):
+    """`script` in a fresh Python process with `folder` as its argument (stdout, stderr kept)."""
+    return subprocess.run(
+        [sys.executable, "-c", script, str(folder)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+
+
 RESTORE_ABSTRACT = """
 import sys, jax, jax.numpy as jnp
 from vtjax.checkpoint import Checkpoints
@@ -206,13 +217,7 @@ def test_an_abstract_target_restores_onto_the_first_local_device(tmp_path):
     """Shapes without shardings come back on this process's first device, whatever device
     wrote them, with the saved values."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_NUM_CPU_DEVICES": "2"}
-    result = subprocess.run(
-        [sys.executable, "-c", RESTORE_ABSTRACT, str(tmp_path / "run")],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env=env,
-    )
+    result = run_child(RESTORE_ABSTRACT, tmp_path / "run", env=env)
     assert result.returncode == 0, result.stderr[-2000:]
     devices, values = result.stdout.strip().splitlines()[-2:]
     assert devices == "[0]"
@@ -310,12 +315,7 @@ except CheckpointError as error:
 
 
 def test_a_refused_write_stops_the_save_and_leaves_the_last_checkpoint(tmp_path):
-    result = subprocess.run(
-        [sys.executable, "-c", WRITE_LIMITED, str(tmp_path / "run")],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    result = run_child(WRITE_LIMITED, tmp_path / "run")
     assert result.returncode == 3, result.stderr[-2000:]
     assert "could not write checkpoint" in result.stdout and "latest/2" in result.stdout
     assert "errno 27" in result.stdout and "latest/1, is intact" in result.stdout
@@ -350,12 +350,7 @@ def test_a_handled_fallback_prints_no_traceback(tmp_path):
     back into the closed loop, and Python printed "RuntimeError: Event loop is closed"
     tracebacks after the step had been skipped correctly (on most runs of this child; the
     reads race). `vtjax.checkpoint` now lets them finish before the loop closes."""
-    result = subprocess.run(
-        [sys.executable, "-c", FALLBACK, str(tmp_path / "run")],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    result = run_child(FALLBACK, tmp_path / "run")
     assert result.returncode == 0, result.stderr[-2000:]
     assert result.stdout.split() == ["1"] * 8
     assert result.stderr.count("skipping") == 8
