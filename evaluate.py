@@ -4,9 +4,9 @@
                        [--no-attribution] [--explain]
     python evaluate.py predict --workdir runs/quickstart --trial TRIAL_DIR --out OUT
 
-Besides the scores (`vtjax.evaluation`), every evaluation writes attribution.json and prints
-what each input contributes (`vtjax.attribution`); `--explain` adds pictures of the CDNA masks
-and kernels of the shown samples (`vtjax.explain`).
+Besides the scores (`vtjax.eval.evaluation`), every evaluation writes attribution.json and prints
+what each input contributes (`vtjax.eval.attribution`); `--explain` adds pictures of the CDNA masks
+and kernels of the shown samples (`vtjax.eval.explain`).
 
 Exit status: 0 done, 2 missing checkpoint, bad config, bad data or an unwritable output folder,
 130 interrupted.
@@ -17,7 +17,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from vtjax import attribution, cli, distributed, evaluation, explain, prediction
+from vtjax import cli
+from vtjax.eval import attribution, evaluation, explain, forecast
+from vtjax.run import distributed
 
 
 def parse_evaluate(argv: list[str]) -> argparse.Namespace:
@@ -73,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if argv[:1] == ["predict"]:
             args = parse_predict(argv[1:])
-            predictions = prediction.predict(args.workdir, args.trial, args.out, steps=args.steps)
+            predictions = forecast.predict(args.workdir, args.trial, args.out, steps=args.steps)
             print(f"wrote {len(predictions)} predicted frames to {args.out}/")
         else:
             args = parse_evaluate(argv)

@@ -20,8 +20,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from vtjax import attribution, cli, distributed, evaluation, training
+from vtjax import cli, training
 from vtjax import config as config_lib
+from vtjax.eval import attribution, evaluation
+from vtjax.run import distributed
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from vtjax import config as config_lib
 from vtjax import data
-from vtjax import run as run_lib
+from vtjax.run import rundata
 
 
 def measure(size: int, trials: int, workers: int, batches: int, root: Path) -> dict:
@@ -27,9 +27,9 @@ def measure(size: int, trials: int, workers: int, batches: int, root: Path) -> d
         {"data": {"root": str(out), "image_size": size, "prefetch": 2}, "train": {"batch_size": 8}}
     )
     start = time.perf_counter()
-    run_data = run_lib.setup_data(config)  # load, split, action statistics
+    run_data = rundata.setup_data(config)  # load, split, action statistics
     load = time.perf_counter() - start
-    it = run_lib.train_iterator(config, run_data)
+    it = rundata.train_iterator(config, run_data)
     stream = it.batches()
     next(stream)  # the thread's start-up is not throughput
     start = time.perf_counter()

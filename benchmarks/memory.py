@@ -35,8 +35,8 @@ def abstract_inputs(config, mesh):
     import jax
     import jax.numpy as jnp
 
-    from vtjax import distributed
-    from vtjax import state as state_lib
+    from vtjax.run import distributed
+    from vtjax.run import state as state_lib
 
     state = distributed.replicated_shapes(state_lib.abstract_state(config), mesh)
     d, t = config.data, config.train
@@ -55,7 +55,7 @@ def abstract_inputs(config, mesh):
 def measure(config_path: str, devices: int, batch: int, remat: bool, dtype: str, flops: bool):
     """One case in this process (which has `devices` CPU devices)."""
     from vtjax import config as config_lib
-    from vtjax import distributed, train_step
+    from vtjax.run import distributed, train_step
 
     overrides = [
         f"train.batch_size={batch}",

@@ -27,9 +27,12 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 from vtjax import config as config_lib  # noqa: E402
-from vtjax import run as run_lib  # noqa: E402
-from vtjax import state as state_lib  # noqa: E402
-from vtjax import train_step, training  # noqa: E402
+from vtjax import training  # noqa: E402
+from vtjax.run import (
+    rundata,
+    train_step,  # noqa: E402
+)
+from vtjax.run import state as state_lib  # noqa: E402
 
 
 def loop_seconds_per_step(config, workdir: pathlib.Path, skip: int) -> float:
@@ -44,7 +47,7 @@ def loop_seconds_per_step(config, workdir: pathlib.Path, skip: int) -> float:
 def train_iterator(config):
     """The training batches of the run layer, without the prefetch thread."""
     config = config_lib.replace(config, data={"prefetch": 0})
-    return run_lib.train_iterator(config, run_lib.setup_data(config))
+    return rundata.train_iterator(config, rundata.setup_data(config))
 
 
 def host_seconds_per_step(config, repeats: int = 20) -> float:

@@ -1,4 +1,5 @@
-"""The vtjax training step (JAX, jit) against its PyTorch reference (`vtjax.torch_ref`), eager.
+"""The vtjax training step (JAX, jit) against its PyTorch reference, eager
+(`vtjax.model.torch_ref`).
 
     python benchmarks/vs_torch.py [--cases 64,256,quickstart] [--repeats 3] [--json FILE]
         [--compile-seq-lens 8,30] [--no-bf16] [--profile auto|always|never] [--torch-threads 2,1]
@@ -9,7 +10,7 @@ CBAM fusion) at 64x64 batch 8; "256" the same at 256x256 batch 1; "quickstart" t
 the paper cases, the config's for the quickstart.
 
 A train step is rollout, loss, gradient and Adam update on both sides (JAX:
-`vtjax.train_step.make_train_step`, the function train.py runs; PyTorch: `zero_grad`, loss,
+`vtjax.run.train_step.make_train_step`, the function train.py runs; PyTorch: `zero_grad`, loss,
 `backward`, `Adam.step`). Same weights (converted from the torch module), same batch, one process.
 PyTorch runs in its default contiguous (NCHW) layout and in channels_last, each with as many
 threads as there are cores and with one thread (`--torch-threads`: on a machine that other
@@ -67,9 +68,11 @@ sys.path.insert(0, str(ROOT / "benchmarks"))  # also when a test loads this file
 
 from matmul_peak import matmul_peak_gflops  # noqa: E402
 
-from vtjax import compiler, convert, predictor, torch_ref, train_step  # noqa: E402
+from vtjax import compiler, convert  # noqa: E402
 from vtjax import config as config_lib  # noqa: E402
-from vtjax import state as state_lib  # noqa: E402
+from vtjax.model import predictor, torch_ref  # noqa: E402
+from vtjax.run import state as state_lib  # noqa: E402
+from vtjax.run import train_step  # noqa: E402
 
 SEQ_LEN = 15
 GOAL = 0.67

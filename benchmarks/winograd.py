@@ -17,7 +17,7 @@ machine's load slows all of them alike; the ratio is Winograd's time over the di
 float32 error of each against a float64 direct convolution (relative to the largest reference
 value, for the output and both gradients) is printed beside it.
 
-With `--step`, the whole train step (`vtjax.train_step.make_train_step`, as in
+With `--step`, the whole train step (`vtjax.run.train_step.make_train_step`, as in
 `benchmarks/vs_torch.py`) under each `model.conv_algorithm`, interleaved the same way, with its
 cold compile time (an empty compilation cache of the process's own), its time loaded from
 that cache, and the first step's loss and gradient norm against the direct step's.
@@ -51,9 +51,11 @@ from vs_torch import (  # noqa: E402
     make_batch,
 )
 
-from vtjax import compiler, layers, predictor, train_step, winograd  # noqa: E402
+from vtjax import compiler  # noqa: E402
 from vtjax import config as config_lib  # noqa: E402
 from vtjax import model as model_lib  # noqa: E402
+from vtjax.model import layers, predictor, winograd  # noqa: E402
+from vtjax.run import train_step  # noqa: E402
 
 
 def same_stride1_convolutions(config) -> list[dict]:

@@ -7,15 +7,17 @@ import pathlib
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 # Bottom to top, as docs/architecture.md draws them.
 LAYERS = (
-    "errors config cli metrics winograd compiler progress data data.format data.pipeline "
-    "data.synth data.synth_physics data.synth_tactile data.synth_vision",
-    "layers cdna predictor rollout model torch_ref",
-    "run checkpoint lock state train_step distributed",
-    "evaluation ablations scores attribution explain metric_registry reports stats tensorboard "
-    "prediction",
+    "errors config cli metrics compiler progress data data.format data.pipeline data.synth "
+    "data.synth.physics data.synth.tactile data.synth.vision",
+    "model model.layers model.cdna model.predictor model.multistep model.winograd model.torch_ref",
+    "run run.rundir run.rundata run.restore run.checkpoint run.lock run.state run.train_step "
+    "run.distributed",
+    "eval eval.evaluation eval.ablations eval.scores eval.attribution eval.explain "
+    "eval.metric_registry eval.reports eval.stats eval.tensorboard eval.forecast",
     "training convert data.__main__",
-    "suite ceilings control control.__main__ control.benchmark control.cem control.costs "
-    "control.foresight control.planners control.world",
+    "suite suite.spec suite.plan suite.runner suite.report suite.markdown suite.__main__ ceilings "
+    "control control.__main__ control.benchmark control.cem control.costs control.foresight "
+    "control.planners control.world",
 )
 LAYER = {name: level for level, names in enumerate(LAYERS) for name in names.split()}
 

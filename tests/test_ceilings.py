@@ -63,7 +63,7 @@ def truth_world(recorded: dict) -> ceilings.World:
 
 def test_full_state_oracle_is_the_noise_free_truth(recorded):
     # Vision: generate_trial with the camera's noise 0. Touch: the trial's own simulation
-    # rendered without its noise stream (render_trial, checked in tests/test_data_synth.py),
+    # rendered without its noise stream (render_trial, checked in tests/data/test_data_synth.py),
     # since generate_trial's LED flicker has no off switch in its parameters.
     clean = generate(merged(PINS, NOISE_OFF))
     params, sim, kin, _ = synth.simulate_trial(

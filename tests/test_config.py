@@ -8,9 +8,10 @@ import pytest
 import train as train_cli
 from vtjax import config as config_lib
 from vtjax.config import ConfigError
+from vtjax.run import rundir
 
 CONFIGS = pathlib.Path(__file__).resolve().parent.parent / "configs"
-# Suites (configs/suites/) are suite files, checked by tests/test_suite.py.
+# Suites (configs/suites/) are suite files, checked by tests/suite/test_suite.py.
 FILES = sorted(p for p in CONFIGS.rglob("*.json") if "suites" not in p.relative_to(CONFIGS).parts)
 
 
@@ -190,7 +191,7 @@ def test_the_smallest_image_size_trains_and_is_scored(tmp_path):
 
 
 def test_marked_fields_decide_what_resume_may_change_and_what_compiles_alike():
-    from vtjax import state
+    from vtjax.run import state
 
     resumable = config_lib.resumable()
     assert {"train.steps", "train.log_every", "train.devices", "name"} <= resumable
@@ -223,7 +224,6 @@ def test_a_saved_config_without_a_later_field_keeps_what_the_run_did(tmp_path, m
     """Runs saved before `data.synthetic_framing` existed were generated with the wide framing:
     reading their config.json must give "wide" (a new config file gets "interaction"), and
     resuming such a run with the wide framing must not be refused as a changed config."""
-    from vtjax import run as run_lib
 
     saved = config_lib.to_dict(config_lib.load("configs/quickstart"))
     del saved["data"]["synthetic_framing"]
@@ -235,8 +235,8 @@ def test_a_saved_config_without_a_later_field_keeps_what_the_run_did(tmp_path, m
     workdir = tmp_path / "old-run"
     workdir.mkdir()
     (workdir / "config.json").write_text(json.dumps(saved))
-    monkeypatch.setattr(run_lib, "_has_checkpoint", lambda _: True)
+    monkeypatch.setattr(rundir, "has_checkpoint", lambda _: True)
     wide = config_lib.load("configs/quickstart", ["data.synthetic_framing=wide"])
-    run_lib.check_workdir(workdir, wide)
-    with pytest.raises(run_lib.RunDirError, match="synthetic_framing"):
-        run_lib.check_workdir(workdir, config_lib.load("configs/quickstart"))
+    rundir.check_workdir(workdir, wide)
+    with pytest.raises(rundir.RunDirError, match="synthetic_framing"):
+        rundir.check_workdir(workdir, config_lib.load("configs/quickstart"))

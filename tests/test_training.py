@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from _run_helpers import ROOT, load_cli, overrides, rows, tiny_config
 
-from vtjax import checkpoint, data, distributed, train_step, training
 from vtjax import config as config_lib
-from vtjax import run as run_lib
+from vtjax import data, training
+from vtjax.run import checkpoint, distributed, rundir, train_step
 
 # 4 windows per trial, 16 in the train split: 4 steps per epoch, so 6-step runs cross an epoch
 # (the Ctrl-C test stops exactly on the boundary).
@@ -159,15 +159,15 @@ def test_a_workdir_with_another_config_is_refused_and_nothing_is_deleted(tmp_pat
     (run / "metrics.jsonl").write_text('{"step": 1}\n')  # stands for an earlier run's outputs
     # training longer, logging differently or on other devices resumes the same run
     longer = config(synthetic, train__steps=60, train__log_every=2, train__devices=1)
-    run_lib.check_workdir(run, longer)
+    rundir.check_workdir(run, longer)
     changed = config(synthetic, train__learning_rate=0.01, model__fusion="conv")
-    with pytest.raises(run_lib.RunDirError) as err:
-        run_lib.check_workdir(run, changed)
+    with pytest.raises(rundir.RunDirError) as err:
+        rundir.check_workdir(run, changed)
     message = str(err.value)
     assert "train.learning_rate: 0.002 -> 0.01" in message
     assert 'model.fusion: "convlstm_cbam" -> "conv"' in message and "--overwrite" in message
     assert (run / "metrics.jsonl").exists()
-    run_lib.archive_used(run)
+    rundir.archive_used(run)
     assert (tmp_path / "run.old-1" / "metrics.jsonl").read_text() == '{"step": 1}\n'
     assert (tmp_path / "run.old-1" / "checkpoints" / "latest" / "3").is_dir()
     assert not run.exists()

@@ -47,15 +47,15 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from vtjax import ablations, attribution, cli, metrics, stats
+from vtjax import cli, metrics
 from vtjax import config as config_lib
 from vtjax import data as data_lib
-from vtjax import run as run_lib
 from vtjax.config import Config
 from vtjax.data import synth
-from vtjax.data import synth_physics as physics
-from vtjax.data import synth_tactile as tactile
+from vtjax.data.synth import physics, tactile
+from vtjax.eval import ablations, attribution, stats
 from vtjax.progress import Progress
+from vtjax.run import rundata, rundir
 
 STREAM = "dynamics_stream"  # the random stream of physics.simulate (stick-slip jitter, drift)
 # Parameters that reach the frames only through the simulated state (sim, kin): the renderers
@@ -141,7 +141,7 @@ class World:
 @dataclasses.dataclass(frozen=True)
 class Timing:
     """Frame count and rate of a generated dataset, its frame size (px) and its camera framing
-    ("interaction" or "wide", `synth_physics.FRAMINGS`)."""
+    ("interaction" or "wide", `synth.physics.FRAMINGS`)."""
 
     frames: int
     fps: float
@@ -507,10 +507,10 @@ def ceilings(
         raise CeilingError(f"keep={keep} must be in 1..samples={samples}: pass another --keep")
     target = config.model.target
     condition = next(s for s in SENSES if s != target)
-    root = pathlib.Path(root) if root else run_lib.dataset_root(config)
+    root = pathlib.Path(root) if root else rundata.dataset_root(config)
     dataset_meta = read_dataset_meta(root)
     timing = generator_timing(dataset_meta, root, config.data.image_size)
-    run_data = run_lib.setup_data(config, root)
+    run_data = rundata.setup_data(config, root)
     names = run_data.splits[split]
     d, context = config.data, config.eval.context_frames
     gen_seed = int(dataset_meta["generator"]["seed"])
@@ -695,7 +695,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.out:
         path = pathlib.Path(args.out) / "ceilings.json"
         path.parent.mkdir(parents=True, exist_ok=True)
-        run_lib.write_atomically(path, json.dumps(report, indent=1))
+        rundir.write_atomically(path, json.dumps(report, indent=1))
         print(f"wrote {path}")
     return 0
 

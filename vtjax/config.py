@@ -24,8 +24,9 @@ CONDITIONS = ("none", *MODALITIES)
 FUSIONS = ("concat", "conv", "convlstm_cbam")
 SCHEDULES = ("none", "finn")
 SYNTH_OBJECTS = ("screw", "ball", "mixed", "roll_out", "approach")  # vtjax.data.synth.OBJECT_MIXES
-SYNTH_FRAMINGS = ("interaction", "wide")  # vtjax.data.synth_physics.FRAMINGS
+SYNTH_FRAMINGS = ("interaction", "wide")  # vtjax.data.synth.physics.FRAMINGS
 COMPUTE_DTYPES = ("float32", "bfloat16")
+CONV_ALGORITHMS = ("direct", "winograd", "auto")  # vtjax.model.winograd; docs/speed.md
 LOSS_REGIONS = ("moving", "box")
 
 
@@ -126,8 +127,8 @@ class TrainConfig:
     the run, N on the first N. `region_weight` > 0 weights the loss of the pixels of
     `loss_region` ("moving": the target's moving region; "box": the occlusion box) by
     1 + `region_weight` (docs/model.md, section 8); 0 is the paper's plain MSE.
-    `tensorboard` writes TensorBoard event files beside
-    metrics.jsonl (`vtjax.tensorboard`): true, false, or "auto" (when tensorboardX is installed).
+    `tensorboard` writes TensorBoard event files beside metrics.jsonl
+    (`vtjax.eval.tensorboard`): true, false, or "auto" (when tensorboardX is installed).
     """
 
     steps: int = _marked(2000, BOOKKEEPING)
@@ -262,11 +263,9 @@ def validate(config: Config) -> None:
         m.compute_dtype in COMPUTE_DTYPES,
         f"model.compute_dtype={m.compute_dtype!r}: choose one of {COMPUTE_DTYPES}",
     )
-    from vtjax.winograd import ALGORITHMS
-
     _fail(
-        m.conv_algorithm in ALGORITHMS,
-        f"model.conv_algorithm={m.conv_algorithm!r}: choose one of {ALGORITHMS}",
+        m.conv_algorithm in CONV_ALGORITHMS,
+        f"model.conv_algorithm={m.conv_algorithm!r}: choose one of {CONV_ALGORITHMS}",
     )
     _fail(
         d.image_size >= min_image_size() and d.image_size % 8 == 0,

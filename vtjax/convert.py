@@ -1,4 +1,4 @@
-"""Checkpoint exchange between vtjax (JAX, NHWC) and `vtjax.torch_ref` (PyTorch, NCHW).
+"""Checkpoint exchange between vtjax (JAX, NHWC) and `vtjax.model.torch_ref` (PyTorch, NCHW).
 
     params = vtjax.convert.params_from_torch(torch_model.state_dict(), config)
     torch_model.load_state_dict(vtjax.convert.params_to_torch(params, config))
@@ -7,7 +7,7 @@
     python -m vtjax.convert to-torch --workdir DIR MODEL.pt
 
 `KEY_MAP` is the whole correspondence: one row per module, with the layout that says how its
-arrays are rearranged; the encoders' and the mask decoder's rows come from `vtjax.predictor`'s
+arrays are rearranged; the encoders' and the mask decoder's rows come from `vtjax.model.predictor`'s
 stage tables (`stage_rows`), so the architecture is written down once. The conversion is a pure
 permutation of values, so both directions round-trip bit for bit. Every key the config's model
 expects must be present with the right shape and nothing else may be there: otherwise
@@ -30,10 +30,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
-from vtjax import cli, predictor
+from vtjax import cli
 from vtjax import config as config_lib
 from vtjax.config import Config
 from vtjax.errors import VtjaxError
+from vtjax.model import predictor
+from vtjax.run import restore, rundir
 
 CONV = "conv"  # kernel [kh, kw, I, O] <-> weight [O, I, kh, kw]; bias <-> bias
 CONV_T = "conv_transpose"  # kernel [kh, kw, I, O] <-> ConvTranspose2d weight [I, O, kh, kw]
@@ -44,7 +46,7 @@ LSTM = "lstm"  # gates (CONV) and norm (NORM)
 
 
 def stage_rows(jax_module: str, torch_module: str, stages) -> tuple:
-    """The KEY_MAP rows of one of `vtjax.predictor`'s stage tables: conv stage `encK` is the
+    """The KEY_MAP rows of one of `vtjax.model.predictor`'s stage tables: conv stage `encK` is the
     torch module's `convK`, up stage `upK` its `deconvK`, either's LayerNorm its `normK`; ConvLSTM
     stages keep their names; skips have no parameters."""
     rows = []
@@ -321,20 +323,19 @@ def write_run(
     without them they are fitted on the train split, as a new training run would.
     """
     from vtjax import data
-    from vtjax import run as run_lib
-    from vtjax import state as state_lib
+    from vtjax.run import state as state_lib
 
     stats = None if action_stats is None else data.ActionStats.from_dict(action_stats)
     if stats is None:
         print("no action statistics in the checkpoint: fitting them on the train split")
-    with run_lib.open_run(config, workdir, overwrite=overwrite, stats=stats) as run:
+    with restore.open_run(config, workdir, overwrite=overwrite, stats=stats) as run:
         if run.restored is not None:
-            raise run_lib.RunDirError(
+            raise rundir.RunDirError(
                 f"{run.workdir} already holds a trained run (step {run.restored.step}): choose "
                 "another --workdir, or pass --overwrite to move it aside"
             )
         state = state_lib.init_state(config, params, step)
-        meta = run_lib.run_meta(config, run.data, step, None, state.rng, None, None)
+        meta = rundir.run_meta(config, run.data, step, None, state.rng, None, None)
         run.checkpoints.save("latest", step, state, {**meta, "converted_from": source})
         return run.workdir
 
@@ -363,9 +364,7 @@ def from_torch(args: argparse.Namespace) -> None:
 def to_torch(args: argparse.Namespace) -> None:
     import torch
 
-    from vtjax import run as run_lib
-
-    params, config, meta, kind = run_lib.restore_best(args.workdir, args.kind)
+    params, config, meta, kind = restore.restore_best(args.workdir, args.kind)
     checkpoint = {
         "state_dict": params_to_torch(params, config),
         "config": config_lib.to_dict(config),
@@ -379,7 +378,7 @@ def to_torch(args: argparse.Namespace) -> None:
 def parse(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="python -m vtjax.convert",
-        description="Convert between PyTorch (vtjax.torch_ref) checkpoints and vtjax runs.",
+        description="Convert between PyTorch (vtjax.model.torch_ref) checkpoints and vtjax runs.",
     )
     commands = parser.add_subparsers(dest="command", required=True)
     up = commands.add_parser("from-torch", help="a .pt state_dict -> a vtjax run directory")

@@ -10,8 +10,8 @@ the lock belong to `vtjax.run`. Metrics rows in `DIR/metrics.jsonl`: `{"split": 
 "ssim", "psnr", "copy_last_frame_mae", "copy_last_frame_mae_moving", "windows", "best"}` after
 each validation (`mae_moving` null when no validation window moves).
 
-The run is data-parallel over the mesh of `vtjax.run.open_run` (docs/scaling.md): the state is
-replicated on it, each step places this process's rows of the global batch, and validation
+The run is data-parallel over the mesh of `vtjax.run.restore.open_run` (docs/scaling.md): the
+state is replicated on it, each step places this process's rows of the global batch, and validation
 scores its windows through the same mesh. On one device this is the single-device loop. In a
 run of several processes every process runs this loop in lockstep (steps, validation, the
 collective checkpoint saves); process 0 alone logs, shows progress and prints.
@@ -19,7 +19,7 @@ collective checkpoint saves); process 0 alone logs, shows progress and prints.
 Resume is automatic: when DIR holds an intact checkpoint, the newest one is restored
 (parameters, optimiser state, step, PRNG key, data-iterator position, normalisation statistics,
 splits) and training continues with exactly the losses an uninterrupted run logs (bitwise on
-CPU). A damaged checkpoint is skipped for the one before it (`vtjax.checkpoint`).
+CPU). A damaged checkpoint is skipped for the one before it (`vtjax.run.checkpoint`).
 
 A non-finite loss or parameter stops the run with `NonFiniteLoss` naming the step and the
 checkpoint a rerun resumes from; no checkpoint is written after it. A checkpoint or metrics
@@ -45,12 +45,12 @@ import time
 import jax
 from jax.sharding import Mesh
 
-from vtjax import distributed, metric_registry, scores, tensorboard, train_step
-from vtjax import run as run_lib
-from vtjax import state as state_lib
 from vtjax.config import Config
 from vtjax.errors import VtjaxError
+from vtjax.eval import metric_registry, scores, tensorboard
 from vtjax.progress import Progress
+from vtjax.run import distributed, restore, rundir, train_step
+from vtjax.run import state as state_lib
 
 
 class NonFiniteLoss(VtjaxError, RuntimeError):
@@ -151,11 +151,11 @@ def train(
 ) -> TrainResult:
     """Trains `config` in `workdir` (resuming when it holds a checkpoint) on `mesh` (default:
     `distributed.make_mesh(train.devices)`); see the module doc."""
-    with run_lib.open_run(config, workdir, overwrite=overwrite, mesh=mesh) as run:
+    with restore.open_run(config, workdir, overwrite=overwrite, mesh=mesh) as run:
         return _loop(run)
 
 
-def _loop(run: run_lib.Run) -> TrainResult:
+def _loop(run: restore.Run) -> TrainResult:
     config, checkpoints, log, iterator = run.config, run.checkpoints, run.log, run.train
     t, mesh = config.train, run.mesh
     counts = distributed.describe(mesh)
@@ -176,7 +176,7 @@ def _loop(run: run_lib.Run) -> TrainResult:
 
     def save(kinds: tuple[str, ...], step: int, position, val: dict | None) -> None:
         nonlocal saved
-        meta = run_lib.run_meta(config, run.data, step, position, state.rng, best, val, mesh)
+        meta = rundir.run_meta(config, run.data, step, position, state.rng, best, val, mesh)
         for kind in kinds:
             checkpoints.save(kind, step, state, meta)
         saved = (step, checkpoints.path("latest", step))

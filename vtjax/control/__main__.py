@@ -19,11 +19,11 @@ import pathlib
 import sys
 
 from vtjax import cli
-from vtjax import run as run_lib
 from vtjax.control import benchmark, cem, foresight
 from vtjax.control import planners as planners_lib
 from vtjax.data import synth
 from vtjax.errors import VtjaxError
+from vtjax.run import rundir
 
 BASELINES = ("random", "scripted", "cem_true_world")
 
@@ -95,7 +95,7 @@ def check_out(out: pathlib.Path, workdirs: list[str]) -> None:
     for workdir in workdirs:
         run = pathlib.Path(workdir).resolve()
         if resolved == run or run in resolved.parents:
-            raise run_lib.RunDirError(
+            raise rundir.RunDirError(
                 f"--out {out} lies inside the run {workdir}; runs are read only here: choose an "
                 "--out elsewhere"
             )
@@ -156,11 +156,11 @@ def build(args) -> tuple[dict, benchmark.Task, dict]:
 def main(argv: list[str] | None = None) -> int:
     args = parse(sys.argv[1:] if argv is None else argv)
     planners, task, run = build(args)
-    out = run_lib.writable(args.out, "--out")
+    out = rundir.writable(args.out, "--out")
     results, shown = benchmark.benchmark(
         planners, task, args.episodes, args.gifs, progress=not args.no_progress
     )
-    with run_lib.replacing(out) as staging:
+    with rundir.replacing(out) as staging:
         summary = benchmark.write_outputs(staging, results, shown, task, run)
     print(benchmark.format_table(summary, task), end="")
     print(f"wrote {out}/")

@@ -1,11 +1,11 @@
 """The push benchmark (docs/control.md, "Benchmark"): every planner gets the same seeded
 episodes (start scene and goal), pushes for a fixed number of frames, and is scored by the
 designated point's final distance to its goal and the success rate within a tolerance, each
-with a 95 % bootstrap interval over episodes (`vtjax.stats.interval`).
+with a 95 % bootstrap interval over episodes (`vtjax.eval.stats.interval`).
 
 Writes to the output folder: summary.json ({planner: {"goal_distance_mm", "success_rate":
 {"mean", "low", "high"}, "episodes"}}), comparisons.json (paired differences of the final
-distance between planners on the same episodes, `vtjax.stats.improvement`), episodes.json
+distance between planners on the same episodes, `vtjax.eval.stats.improvement`), episodes.json
 (every episode's distance over time), run.json (the settings and the planning times),
 table.md, distance.png (goal distance over time) and episode GIFs.
 """
@@ -20,10 +20,10 @@ import time
 
 import numpy as np
 
-from vtjax import reports, stats
 from vtjax.control import planners as planners_lib
 from vtjax.control import world as world_lib
 from vtjax.errors import VtjaxError
+from vtjax.eval import reports, stats
 from vtjax.progress import Progress
 
 
@@ -179,7 +179,7 @@ def format_table(summary: dict, task: Task) -> str:
 
 def plot_distance(path: pathlib.Path, results: dict[str, list[dict]], task: Task) -> None:
     """Goal distance (mm) over the frames of an episode: per planner the mean over episodes
-    with its 95 % interval, and the success tolerance (matplotlib, as `vtjax.reports`)."""
+    with its 95 % interval, and the success tolerance (matplotlib, as `vtjax.eval.reports`)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -256,7 +256,7 @@ def benchmark(planners: dict, task: Task, episodes: int, gifs: int = 2, progress
 
 
 def write_outputs(out: pathlib.Path, results: dict, shown: dict, task: Task, run: dict) -> dict:
-    """Every output file into `out` (a staging folder, `vtjax.run.replacing`); returns the
+    """Every output file into `out` (a staging folder, `vtjax.run.rundir.replacing`); returns the
     summary."""
     summary = summarise(results, task)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

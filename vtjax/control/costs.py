@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vtjax import cdna
+from vtjax.model import cdna
 
 
 def pixel_distribution(position, size: int) -> np.ndarray:

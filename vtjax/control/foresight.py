@@ -21,14 +21,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vtjax import checkpoint, compiler, data, rollout
+from vtjax import compiler, data
 from vtjax import config as config_lib
-from vtjax import run as run_lib
-from vtjax import state as state_lib
 from vtjax.config import Config
 from vtjax.control import costs
 from vtjax.data import synth
 from vtjax.errors import VtjaxError
+from vtjax.model import multistep
+from vtjax.run import checkpoint, restore, rundir
+from vtjax.run import state as state_lib
 
 COSTS = ("pixel", "image")
 
@@ -76,11 +77,11 @@ def open_model(workdir: str | pathlib.Path) -> Foresight:
     """The best checkpoint of a run, checked to be a vision predictor with an action input."""
     workdir = pathlib.Path(workdir)
     if not workdir.is_dir():
-        raise run_lib.RunDirError(f"--workdir {workdir}: no such folder; pass a trained run")
+        raise rundir.RunDirError(f"--workdir {workdir}: no such folder; pass a trained run")
     saved = workdir / "config.json"
     if saved.is_file():  # checked before anything is restored
         check_model(config_lib.from_saved(json.loads(saved.read_text())), workdir)
-    params, config, meta, _ = run_lib.restore_best(workdir)
+    params, config, meta, _ = restore.restore_best(workdir)
     check_model(config, workdir)
     stats = data.ActionStats.from_dict(meta["action_stats"])
     return Foresight(params, config, stats, workdir)
@@ -129,7 +130,7 @@ def plan_rollout(params, config: Config, form: str, mean, std, context: dict, pl
     if config.model.condition == "tactile":
         held = jnp.broadcast_to(context["tactile"][-1], (h, *vision.shape[1:]))
         batch["tactile"] = jnp.concatenate([context["tactile"], held])[None]
-    predictions, aux = rollout.rollout(params, config, batch, context_frames=c, return_aux=True)
+    predictions, aux = multistep.rollout(params, config, batch, context_frames=c, return_aux=True)
     return predictions[0, c - 1 :], aux["kernels"][0, c - 1 :], aux["masks"][0, c - 1 :]
 
 

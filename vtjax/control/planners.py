@@ -14,7 +14,7 @@ import numpy as np
 
 from vtjax.control import cem, costs, foresight
 from vtjax.control import world as world_lib
-from vtjax.data import synth_physics as physics
+from vtjax.data.synth import physics
 
 NOMINAL_SPEED = 0.05  # m/s: the middle of the generator's cruise speeds (0.02-0.08 m/s)
 TRACKERS = ("model", "true")

@@ -4,16 +4,16 @@ commanded finger displacements instead of a recorded motion profile (docs/contro
 A world is one trial of the generator: `PushWorld.reset` draws its parameters, random streams,
 camera framing and first frames exactly as `vtjax.data.synth.generate_trial` does for trial
 `index` of dataset `seed`; `step` moves the finger by a planar displacement over one frame.
-Within a frame the finger moves at constant velocity over `synth_physics.SUBSTEPS` substeps,
-the object follows the generator's contact model (`synth_physics.Push`), and the frame is
+Within a frame the finger moves at constant velocity over `synth.physics.SUBSTEPS` substeps,
+the object follows the generator's contact model (`synth.physics.Push`), and the frame is
 rendered with the generator's renderers and noise streams. `follow` takes a substep path
-along the push instead; fed the generator's own path (`synth_physics.finger_path`) it gives
+along the push instead; fed the generator's own path (`synth.physics.finger_path`) it gives
 the recorded trial bit for bit.
 
 Beyond the generator's straight pushes the finger may move across the push direction n too
 (the tool's yaw stays): the gel then slides across the object, which it pushes only with its
 face (`touching`); the sides of the DIGIT and its bracket pass through objects. Commands are
-clipped to `MAX_SPEED` per axis and to the workspace (`synth_physics.WORKSPACE_X`,
+clipped to `MAX_SPEED` per axis and to the workspace (`synth.physics.WORKSPACE_X`,
 `WORKSPACE_Y`, for the DIGIT's centre), and `Clip` reports what was clipped.
 """
 
@@ -25,8 +25,7 @@ import dataclasses
 import numpy as np
 
 from vtjax.data import synth
-from vtjax.data import synth_physics as physics
-from vtjax.data import synth_tactile as tactile
+from vtjax.data.synth import physics, tactile
 
 MAX_SPEED = 0.15  # m/s per axis: above every finger speed of the generated trials (0.144)
 WORKSPACE = (physics.WORKSPACE_X, physics.WORKSPACE_Y)  # of the DIGIT's centre, m
@@ -45,7 +44,7 @@ class Observation:
 @dataclasses.dataclass(frozen=True)
 class State:
     """The true state after a frame: object centre `[3]` (m) and yaw (rad), whether the gel is
-    in contact (indented by at least `synth_physics.CONTACT_MM`), the indentation (mm) and the
+    in contact (indented by at least `synth.physics.CONTACT_MM`), the indentation (mm) and the
     DIGIT's centre `[3]` (m)."""
 
     object_centre: np.ndarray
@@ -196,7 +195,7 @@ class PushWorld:
         return out
 
     def _centre(self, push: physics.Push, lateral: float) -> np.ndarray:
-        """The object centre `[3]` of a contact state, as `synth_physics.poses` places it."""
+        """The object centre `[3]` of a contact state, as `synth.physics.poses` places it."""
         n, u = self.axes
         face = np.array([*self.params["start"], 0.0]) + physics.BODY_HALF[0] * n
         centre = face + push.w_obj * n + (push.u0 / 1000.0) * u + lateral * u
@@ -205,7 +204,7 @@ class PushWorld:
 
     def follow(self, path) -> tuple[Observation, State]:
         """Move the finger along the push through one frame's substeps `[SUBSTEPS, 3]` of
-        (distance along n from the start, speed, acceleration), as `synth_physics.finger_path`
+        (distance along n from the start, speed, acceleration), as `synth.physics.finger_path`
         gives them; not clipped."""
         return self._advance([(s, v, a, self.lateral) for s, v, a in np.asarray(path)])
 
@@ -236,7 +235,7 @@ class PushWorld:
         return Clip(requested, executed, clipped)
 
     def poses(self) -> dict:
-        """`synth_physics.poses` of every frame so far (later frames hold zeros)."""
+        """`synth.physics.poses` of every frame so far (later frames hold zeros)."""
         return physics.poses(self.params, self.sim)
 
     @staticmethod

@@ -18,7 +18,7 @@ from vtjax import cli
 
 from .format import DataError, load_dataset, validate
 from .synth import DEFAULT_TRIALS, OBJECT_MIXES, synthesize
-from .synth_physics import FRAMINGS
+from .synth.physics import FRAMINGS
 
 
 def cmd_validate(args: argparse.Namespace) -> int:

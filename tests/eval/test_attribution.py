@@ -1,0 +1,106 @@
+"""Attribution: a model blind to its condition shows no difference when the condition is removed;
+one that sees it does; per-trial aggregation against a direct loop."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vtjax import config, model
+from vtjax.eval import ablations, attribution, scores
+
+VARIANTS = ("model", "condition_zeroed", "condition_shuffled", "condition_other_trial")
+
+
+def tiny_config():
+    return config.from_dict(
+        {
+            "data": {"image_size": 16, "seq_len": 5},
+            "model": {"width": 0.125, "num_kernels": 2, "target": "vision", "condition": "tactile"},
+            "train": {"context_frames": 2},
+            "eval": {"context_frames": 1},
+        }
+    )
+
+
+def batch(seed=0, b=2, t=5, size=16):
+    rng = np.random.default_rng(seed)
+    return {
+        "vision": jnp.asarray(rng.random((b, t, size, size, 3)), jnp.float32),
+        "tactile": jnp.asarray(rng.random((b, t, size, size, 3)), jnp.float32),
+        "action": jnp.asarray(rng.standard_normal((b, t, 6)), jnp.float32),
+    }
+
+
+def scores_of(params, cfg, data):
+    other = jnp.asarray(np.random.default_rng(9).random(data["tactile"].shape), jnp.float32)
+    batch = {**data, ablations.OTHER_CONDITION: other}
+    by_ablation, _ = scores.batch_scores(
+        params, batch, jax.random.key(1), config=cfg, context_frames=1, ablations=VARIANTS
+    )
+    return by_ablation
+
+
+def test_a_model_blind_to_its_condition_shows_no_difference():
+    cfg = tiny_config()
+    params = model.init_params(cfg, jax.random.key(0))
+    assert "condition_encoder" in params
+    blind = {
+        **params,
+        "condition_encoder": jax.tree.map(jnp.zeros_like, params["condition_encoder"]),
+    }
+    scores = scores_of(blind, cfg, batch())
+    for variant in VARIANTS[1:]:
+        for name in ("mae", "ssim", "mae_moving"):
+            np.testing.assert_array_equal(scores[variant][name], scores["model"][name])
+
+
+def test_a_model_that_sees_its_condition_shows_a_difference():
+    cfg = tiny_config()
+    params = model.init_params(cfg, jax.random.key(0))
+    scores = scores_of(params, cfg, batch())
+    for variant in VARIANTS[1:]:
+        gap = np.abs(np.asarray(scores[variant]["mae"]) - np.asarray(scores["model"]["mae"]))
+        assert gap.max() > 1e-6, variant
+
+
+def test_applicable_variants():
+    cfg = tiny_config()
+    assert ablations.applicable(cfg) == ablations.ABLATIONS
+    none = config.replace(cfg, model={"condition": "none", "use_action": False})
+    assert ablations.applicable(none) == ("model", "copy_last_frame")
+
+
+def test_permute_time_permutes_each_sample():
+    x = jnp.arange(2 * 6 * 3, dtype=jnp.float32).reshape(2, 6, 3, 1, 1)
+    y = np.asarray(ablations.permute_time(x, jax.random.key(0)))
+    for b in range(2):
+        rows = sorted(tuple(r.ravel()) for r in y[b])
+        assert rows == sorted(tuple(r.ravel()) for r in np.asarray(x[b]))
+
+
+def test_trial_accumulator_equals_a_direct_loop():
+    rng = np.random.default_rng(2)
+    trial = np.array([0, 0, 1, 2, 2, 2])
+    weights = np.array([1, 1, 1, 1, 1, 0], np.float32)  # the last window is padding
+    mae = rng.random((6, 3))
+    present = (rng.random((6, 3)) > 0.3).astype(np.float32)
+    present[2] = 0.0  # trial 1 has no moving pixel at all
+    acc = attribution.TrialAccumulator(trials=3, steps=3)
+    acc.add({"model": {"mae": mae, "mae_moving": mae, "mae_moving_n": present}}, trial, weights)
+    out = acc.result()["model"]
+    for t in range(3):
+        rows = [i for i in range(6) if trial[i] == t and weights[i] > 0]
+        per_step = [np.mean([mae[i, k] for i in rows]) for k in range(3)]
+        assert out["mae"]["per_trial_step"][t] == pytest.approx(per_step)
+        assert out["mae"]["per_trial"][t] == pytest.approx(np.mean(per_step))
+        moving = []
+        for k in range(3):
+            got = [mae[i, k] for i in rows if present[i, k] > 0]
+            want = np.mean(got) if got else None
+            assert out["mae_moving"]["per_trial_step"][t][k] == pytest.approx(want)
+            if got:
+                moving.append(want)
+        assert out["mae_moving"]["per_trial"][t] == (
+            pytest.approx(np.mean(moving)) if moving else None
+        )
