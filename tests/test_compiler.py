@@ -41,7 +41,8 @@ events = []
 jax.monitoring.register_event_listener(lambda name, **kw: events.append(name))
 sys.path.insert(0, sys.argv[1])
 from _run_helpers import tiny_config
-from vtjax import compiler, state, train_step
+from vtjax import compiler
+from vtjax.run import state, train_step
 config = tiny_config(sys.argv[2])
 shape = (config.train.batch_size, config.data.seq_len, 32, 32, 3)
 rows = {"vision": np.zeros(shape, np.float32), "tactile": np.zeros(shape, np.float32),

@@ -182,7 +182,7 @@ def trained_steps(workdir: pathlib.Path) -> list[int]:
 # another host (pid argv[2], which is not alive here): only the flock says the lock is held.
 FOREIGN_HOLDER = """
 import json, os, sys, time
-from vtjax import lock
+from vtjax.run import lock
 hold = lock.WorkdirLock(sys.argv[1])
 hold.acquire()
 with open(hold.path, "r+") as file:
