@@ -53,7 +53,7 @@ from vtjax import data as data_lib
 from vtjax.config import Config
 from vtjax.data import synth
 from vtjax.data.synth import physics, tactile
-from vtjax.eval import ablations, attribution, stats
+from vtjax.eval import ablations, attribution, scores, stats
 from vtjax.progress import Progress
 from vtjax.run import rundata, rundir
 
@@ -539,7 +539,7 @@ def ceilings(
             )
         )
     windows = {job.trial: len(job.starts) for job in jobs}
-    accumulator = attribution.TrialAccumulator(len(names), d.seq_len - 1)
+    sums = scores.WeightedSums(len(names))
     ess: dict[str, list] = {name: [] for name in ORACLES}
     score = functools.partial(trial_scores, draw_source=draw_source)
     bar = Progress(len(jobs), f"ceilings {split}", unit="trials") if progress else None
@@ -552,7 +552,7 @@ def ceilings(
     try:
         for done, (job, (by_oracle, sizes)) in enumerate(zip(jobs, results, strict=True), start=1):
             trial = np.full(len(job.starts), job.trial)
-            accumulator.add(by_oracle, trial, np.ones(len(job.starts)))
+            sums.add(by_oracle, np.ones(len(job.starts)), trial)
             for name, values in sizes.items():
                 ess[name].extend(values)
             if bar is not None:
@@ -563,7 +563,7 @@ def ceilings(
             pool.join()
         if bar is not None:
             bar.close()
-    variants = accumulator.result()
+    variants = attribution.per_trial(sums)
     return {
         "split": split,
         "trials": names,

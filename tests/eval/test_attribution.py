@@ -79,16 +79,16 @@ def test_permute_time_permutes_each_sample():
         assert rows == sorted(tuple(r.ravel()) for r in np.asarray(x[b]))
 
 
-def test_trial_accumulator_equals_a_direct_loop():
+def test_per_trial_sums_equal_a_direct_loop():
     rng = np.random.default_rng(2)
     trial = np.array([0, 0, 1, 2, 2, 2])
     weights = np.array([1, 1, 1, 1, 1, 0], np.float32)  # the last window is padding
     mae = rng.random((6, 3))
     present = (rng.random((6, 3)) > 0.3).astype(np.float32)
     present[2] = 0.0  # trial 1 has no moving pixel at all
-    acc = attribution.TrialAccumulator(trials=3, steps=3)
-    acc.add({"model": {"mae": mae, "mae_moving": mae, "mae_moving_n": present}}, trial, weights)
-    out = acc.result()["model"]
+    sums = scores.WeightedSums(groups=3)
+    sums.add({"model": {"mae": mae, "mae_moving": mae, "mae_moving_n": present}}, weights, trial)
+    out = attribution.per_trial(sums)["model"]
     for t in range(3):
         rows = [i for i in range(6) if trial[i] == t and weights[i] > 0]
         per_step = [np.mean([mae[i, k] for i in rows]) for k in range(3)]

@@ -73,7 +73,7 @@ def test_moving_region_means_leave_out_still_windows():
     levels[2, 1:, 4:6, 4:6] += 8  # window 2: 8 levels is not motion, so it is still
     frames = (levels.astype(np.float32) / np.float32(255)).astype(np.float32)
     prediction = rng.random((3, steps, size, size, 3), dtype=np.float32)
-    accumulator = scores.Accumulator()
+    accumulator = scores.WeightedSums()
     out = scores.moving_scores(prediction, frames)
     accumulator.add({"model": {k: np.asarray(v) for k, v in out.items()}}, np.ones(3, np.float32))
     got = accumulator.per_step()["model"]["mae_moving"]

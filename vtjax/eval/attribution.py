@@ -53,45 +53,21 @@ DEFINITIONS = {
 }
 
 
-class TrialAccumulator:
-    """Weighted sums of per-window scores per (trial, step)."""
-
-    def __init__(self, trials: int, steps: int):
-        self.shape = (trials, steps)
-        self.sums: dict[tuple[str, str], np.ndarray] = {}
-        self.counts: dict[tuple[str, str], np.ndarray] = {}
-
-    def add(self, batch_scores: dict, trial: np.ndarray, weights: np.ndarray) -> None:
-        """`batch_scores` `{variant: {score: [B, S]}}`, `trial` `[B]` indices, `weights`
-        `[B]`."""
-        for variant, values in batch_scores.items():
-            for name, value in values.items():
-                if name.endswith("_n"):
-                    continue
-                w = weights[:, None] * np.asarray(values.get(name + "_n", 1.0))
-                w = np.broadcast_to(w, value.shape)
-                key = (variant, name)
-                if key not in self.sums:
-                    self.sums[key] = np.zeros(self.shape)
-                    self.counts[key] = np.zeros(self.shape)
-                np.add.at(self.sums[key], trial, value * w)
-                np.add.at(self.counts[key], trial, w)
-
-    def result(self) -> dict:
-        """`{variant: {score: {"per_trial_step", "per_trial", "mean"}}}` (None where empty)."""
-        out: dict = {}
-        for (variant, name), total in self.sums.items():
-            count = self.counts[(variant, name)]
-            per_step = np.where(count > 0, total / np.maximum(count, 1e-12), np.nan)
-            present = np.any(count > 0, axis=1)
-            per_trial = np.full(len(per_step), np.nan)
-            per_trial[present] = np.nanmean(per_step[present], axis=1)
-            out.setdefault(variant, {})[name] = {
-                "per_trial_step": _nullable(per_step),
-                "per_trial": _nullable(per_trial),
-                "mean": float(np.nanmean(per_trial)) if present.any() else None,
-            }
-        return out
+def per_trial(sums: scores.WeightedSums) -> dict:
+    """`{variant: {score: {"per_trial_step", "per_trial", "mean"}}}` from sums grouped by trial
+    (None where empty): the means per (trial, step), per trial over its steps, and over the
+    trials."""
+    out: dict = {}
+    for (variant, name), per_step in sums.means().items():
+        present = ~np.isnan(per_step).all(axis=1)
+        trials = np.full(len(per_step), np.nan)
+        trials[present] = np.nanmean(per_step[present], axis=1)
+        out.setdefault(variant, {})[name] = {
+            "per_trial_step": _nullable(per_step),
+            "per_trial": _nullable(trials),
+            "mean": float(np.nanmean(trials)) if present.any() else None,
+        }
+    return out
 
 
 def _nullable(values: np.ndarray):
@@ -144,14 +120,14 @@ class Attribution:
     def run(self, opened, scored: scores.ScoredSplit) -> dict:
         config, names = opened.config, opened.names
         steps = config.data.seq_len - 1
-        accumulator = TrialAccumulator(len(names), steps)
+        sums = scores.WeightedSums(len(names))
         windows = np.zeros(len(names), np.int64)
         for batch in scored.batches:
             # In sorted order, as jax.device_get always gave the report its ablations.
             chosen = {name: batch.scores[name] for name in sorted(self.ablations)}
-            accumulator.add(chosen, batch.trial, batch.weights)
+            sums.add(chosen, batch.weights, batch.trial)
             np.add.at(windows, batch.trial[batch.weights > 0], 1)
-        results = accumulator.result()
+        results = per_trial(sums)
         report = {
             "split": opened.split,
             "trials": names,

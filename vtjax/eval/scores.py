@@ -164,30 +164,49 @@ def pad_batch(batch: dict, size: int) -> tuple[dict, np.ndarray]:
     return {key: np.asarray(value)[index] for key, value in batch.items()}, weights
 
 
-class Accumulator:
-    """Weighted per-step sums of scores over windows."""
+class WeightedSums:
+    """Weighted sums of per-window scores per (group, step), in float64. A group is a trial for
+    the attribution and the ceilings, and the whole split for the scores: one accumulation
+    serves both, so the split's means and the per-trial ones are summed the same way."""
 
-    def __init__(self):
+    def __init__(self, groups: int = 1):
+        self.groups = groups
         self.sums: dict[tuple[str, str], np.ndarray] = {}
         self.counts: dict[tuple[str, str], np.ndarray] = {}
 
-    def add(self, scores: dict[str, dict[str, np.ndarray]], weights: np.ndarray) -> None:
+    def add(self, scores: dict, weights: np.ndarray, group: np.ndarray | None = None) -> None:
+        """`scores` `{method: {score: [B, S]}}`, where `<score>_n` `[B, S]` (when present) weighs
+        each window's `<score>` by how many pixels it covers; `weights` `[B]` (0 for padding);
+        `group` `[B]` indices (default: every window in group 0)."""
+        group = np.zeros(len(weights), np.int64) if group is None else group
         for method, values in scores.items():
             for name, value in values.items():
                 if name.endswith("_n"):
                     continue
-                w = np.broadcast_to(weights[:, None] * values.get(name + "_n", 1.0), value.shape)
+                w = weights[:, None] * np.asarray(values.get(name + "_n", 1.0))
+                w = np.broadcast_to(w, value.shape)
                 key = (method, name)
-                self.sums[key] = self.sums.get(key, 0.0) + np.sum(value * w, axis=0)
-                self.counts[key] = self.counts.get(key, 0.0) + np.sum(w, axis=0)
+                if key not in self.sums:
+                    self.sums[key] = np.zeros((self.groups, value.shape[1]))
+                    self.counts[key] = np.zeros((self.groups, value.shape[1]))
+                np.add.at(self.sums[key], group, value * w)
+                np.add.at(self.counts[key], group, w)
+
+    def means(self) -> dict[tuple[str, str], np.ndarray]:
+        """`{(method, score): [G, S]}` weighted means; nan where a (group, step) had no
+        weight (no window, or no frame with that region)."""
+        return {
+            key: np.where(count > 0, self.sums[key] / np.maximum(count, 1e-12), np.nan)
+            for key, count in self.counts.items()
+        }
 
     def per_step(self) -> dict[str, dict[str, list[float | None]]]:
-        """`{method: {score: [value per step]}}`; None where no frame had that region."""
+        """`{method: {score: [value per step]}}` of group 0; None where no frame had that
+        region."""
         out: dict[str, dict[str, list]] = {}
-        for (method, name), total in self.sums.items():
-            count = self.counts[(method, name)]
-            values = [float(s / c) if c > 0 else None for s, c in zip(total, count, strict=True)]
-            out.setdefault(method, {})[name] = values
+        for (method, name), values in self.means().items():
+            steps = [None if np.isnan(v) else float(v) for v in values[0]]
+            out.setdefault(method, {})[name] = steps
         return out
 
 
@@ -227,7 +246,7 @@ class ScoredSplit:
 
     def means(self, ablations: Sequence[str]) -> dict[str, dict[str, Any]]:
         """`{ablation: {score: [per step], score_mean: float}}`: means over the windows."""
-        accumulator = Accumulator()
+        accumulator = WeightedSums()
         for batch in self.batches:
             accumulator.add({name: batch.scores[name] for name in ablations}, batch.weights)
         return summarise(accumulator.per_step())
