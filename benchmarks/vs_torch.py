@@ -1,44 +1,64 @@
 """The vtjax training step (JAX, jit) against its PyTorch reference (`vtjax.torch_ref`), eager.
 
-    python benchmarks/vs_torch.py [--cases 64,256,quickstart] [--repeats 3] [--json FILE]
-        [--compile-seq-lens 8,30] [--no-bf16] [--profile auto|always|never] [--torch-threads 2,1]
+    python benchmarks/vs_torch.py [--cases quickstart,64,256] [--repeats 2] [--json FILE]
+        [--algorithms direct,auto] [--bf16 auto|on|off] [--torch-layouts nchw,channels_last]
+        [--torch-threads 2,1] [--compile-seq-lens 8,30] [--profile never|auto|always]
 
 Cases: "64" is the paper model (width 1.0, vision target, tactile condition, action, ConvLSTM +
 CBAM fusion) at 64x64 batch 8; "256" the same at 256x256 batch 1; "quickstart" the model of
 `configs/quickstart` (its image size, width and batch). 15-frame windows; 4 context frames for
-the paper cases, the config's for the quickstart.
+the paper cases, the config's for the quickstart. Every row names the CPU (/proc/cpuinfo).
 
 A train step is rollout, loss, gradient and Adam update on both sides (JAX:
 `vtjax.train_step.make_train_step`, the function train.py runs; PyTorch: `zero_grad`, loss,
 `backward`, `Adam.step`). Same weights (converted from the torch module), same batch, one process.
-PyTorch runs in its default contiguous (NCHW) layout and in channels_last, each with as many
-threads as there are cores and with one thread (`--torch-threads`: on a machine that other
-processes also load, PyTorch's OpenMP threads spin at every operation's barrier and two threads
-can be many times slower than one); `torch_step_s` is the fastest of these variants and the row
-says which. The bf16 row sets JAX `model.compute_dtype=bfloat16` against PyTorch under
-`torch.autocast("cpu", torch.bfloat16)` (its fastest variant).
+JAX runs once per `model.conv_algorithm` of `--algorithms` (default `direct` and `auto`; where
+`auto` picks the direct convolution for every layer it is the same program, timed once).
+PyTorch runs in each layout of `--torch-layouts` (default NCHW, its contiguous layout, the
+fastest in every quiet run on the Xeon of docs/speed.md) with each thread count of
+`--torch-threads` (default: as many as cores; with 1 as well, on a machine that other processes
+load, where PyTorch's OpenMP threads spin at every operation's barrier); `torch_step_s` is the
+fastest of these variants and the row says which. The bf16 row sets JAX
+`model.compute_dtype=bfloat16` against PyTorch under `torch.autocast("cpu", torch.bfloat16)`;
+`--bf16 auto` runs it only on a CPU with bfloat16 instructions (`avx512_bf16` or `amx_bf16` in
+/proc/cpuinfo's flags): without them both sides emulate bfloat16 and a 64x64 autocast step takes
+minutes.
 
 Every variant is compiled/warmed once, then the variants run interleaved, one call each per
 round, for `--repeats` rounds; times are medians. A PyTorch variant more than 1.5x slower than
 the fastest of its precision in the first round is not run again (it cannot be the fastest).
-The JAX train step is compiled twice, with an empty persistent compilation cache of the
-process's own: `jax_compile_s` is tracing plus the real compilation, `jax_cached_compile_s`
-tracing afresh plus the load from the cache, what a later run with the same config pays instead
-(`vtjax.compiler.cache_dir`).
-GFLOP/s use XLA's cost analysis of one predictor step's forward and backward times the 14 steps
-(the loss and Adam are negligible); the float32 matmul peak is measured in the same process
-before and after (the larger counts).
+Each JAX train step is compiled twice, with an empty persistent compilation cache of the
+process's own: `compile_s` is tracing plus the real compilation, `cached_compile_s` tracing
+afresh plus the load from the cache, what a later run with the same config pays instead
+(`vtjax.compiler.cache_dir`). The JAX losses after the timed calls (the same number of steps
+from the same state) are printed per algorithm: they agree to float32 rounding.
+
+Convolutions alone (`convolutions_alone`): every distinct forward convolution of one predictor
+step (`layer_convolutions`), as one jitted function computing its output and both gradients
+(what the train step runs for it: `layers.conv2d` for `direct`, `winograd.conv2d_same` where
+`auto` picks Winograd), timed alone, interleaved over `--conv-rounds` rounds (medians) and
+multiplied by its calls per train step. The FLOPs are those the algorithm executes, counted from
+the layer shapes (`convolution_flop`): 2 per multiply-add, the input gradient and the weight
+gradient each as many as the forward. Direct: B Ho Wo kh kw I O multiply-adds per forward;
+Winograd F(m x m, r x r): its per-point matmuls, (m + r - 1)^2 T I O with T = B ceil(Ho/m)
+ceil(Wo/m) tiles; its transforms (additions with constant weights) are not counted. XLA's own
+count of the same programs (transforms included) is printed beside it. GFLOP/s are these FLOPs
+over the convolutions-alone time and over the whole step's (the convolutions are 99 % of XLA's
+count of the 64x64 direct step); the float32 matmul peak is measured in the same process before
+and after (the larger counts).
+
 The load average and the CPU steal time (the share of the timed rounds that the hypervisor gave
 to other virtual machines, from /proc/stat) are printed: the ratios are what to compare on a
 shared machine, but under steal PyTorch's one-thread variant can come out fastest while JAX
-keeps its pool of one thread per core, which biases the ratio against JAX. When JAX's
-float32 step is above 0.67x PyTorch's (`--profile auto`), the benchmark shows where the time
-goes: the JAX step's convolutions timed directly (`convolution_profile`: each distinct one
-compiled alone and multiplied by its calls, which also gives the ratio if nothing but them took
-time), PyTorch's convolutions from its profiler, and one more JAX step traced with
-`jax.profiler`, its time per XLA operation kind. The trace ranks the work beside the
-convolutions, not against them: XLA:CPU runs a convolution's work on its thread pool, outside
-the traced spans.
+keeps its pool of one thread per core, which biases the ratio against JAX.
+
+`--profile always` (or `auto`: when JAX's direct step is above 0.67x PyTorch's) adds the full
+per-convolution profile of the direct step, slow on a 2-core machine: every distinct
+convolution primitive of the traced train step (forward, input- and weight-gradient forms)
+compiled alone and timed (`convolution_profile`), PyTorch's convolutions from its profiler, and
+one more JAX step traced with `jax.profiler`, its time per XLA operation kind. The trace ranks
+the work beside the convolutions, not against them: XLA:CPU runs a convolution's work on its
+thread pool, outside the traced spans.
 """
 
 from __future__ import annotations
@@ -49,6 +69,7 @@ import functools
 import json
 import os
 import pathlib
+import platform
 import re
 import statistics
 import sys
@@ -67,13 +88,19 @@ sys.path.insert(0, str(ROOT / "benchmarks"))  # also when a test loads this file
 
 from matmul_peak import matmul_peak_gflops  # noqa: E402
 
-from vtjax import compiler, convert, predictor, torch_ref, train_step  # noqa: E402
+from vtjax import compiler, convert, layers, predictor, torch_ref, train_step, winograd  # noqa: E402
 from vtjax import config as config_lib  # noqa: E402
 from vtjax import state as state_lib  # noqa: E402
 
 SEQ_LEN = 15
 GOAL = 0.67
 LAYOUTS = ("nchw", "channels_last")
+BF16_FLAGS = ("avx512_bf16", "amx_bf16")
+ROUNDS = {"quickstart": (1, 5), "64": (0, 1), "256": (0, 1)}
+"""Per case, the default (untimed warm-up calls, timed rounds) of every step variant: what fits
+the whole default run in 20 minutes on a loaded 2-core machine (docs/speed.md). A paper-case
+step takes 30-100 s there, so each variant runs once, its first call; `--warmup` and
+`--repeats` set both for every case."""
 
 
 def case_config(name: str, seq_len: int = SEQ_LEN) -> config_lib.Config:
@@ -119,21 +146,27 @@ def steal_share(before: list[int], after: list[int]) -> float | None:
     return delta[7] / max(1, sum(delta))
 
 
-def step_gflop(config, params, batch) -> float:
-    """GFLOP of one train step: XLA's count for one predictor step, forward and backward,
-    times the number of predicted frames."""
-    frames = jnp.asarray(batch["vision"][:, 0])
-    action = jnp.asarray(batch["action"][:, 0])
-    state = predictor.zero_state(config, frames.shape[0])
-
-    def one(params, state, frame):
-        prediction, _, _ = predictor.step(params, config, state, frame, frame, action)
-        return jnp.sum(prediction)
-
-    compiled = compiler.jit(jax.grad(one, argnums=(0, 1, 2))).lower(params, state, frames)
-    cost = compiled.compile().cost_analysis()
-    cost = cost[0] if isinstance(cost, list) else cost
-    return float(cost.get("flops", 0.0)) * (config.data.seq_len - 1) / 1e9
+def cpu_description(cpuinfo: str | None = None) -> dict:
+    """The CPU model, its widest vector extension and its bfloat16 instructions, from
+    /proc/cpuinfo (`cpuinfo`: its text; read from the file where None, "" where there is none):
+    `{"model": "AMD EPYC", "cores": 2, "vector": "AVX2", "bf16": []}`."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = pathlib.Path("/proc/cpuinfo").read_text()
+        except OSError:
+            cpuinfo = ""
+    fields = {}
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())  # the first processor's
+    flags = set(fields.get("flags", "").split())
+    vector = next((n for f, n in (("avx512f", "AVX-512"), ("avx2", "AVX2")) if f in flags), "")
+    return {
+        "model": fields.get("model name") or platform.processor() or "unknown",
+        "cores": os.cpu_count(),
+        "vector": vector or "no AVX2",
+        "bf16": [f for f in BF16_FLAGS if f in flags],
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -166,9 +199,10 @@ def jax_step(config, params, batch):
     holder = {"state": state}
 
     def run():
-        holder["state"], out = compiled(holder["state"], batch)
-        jax.block_until_ready(out)
+        holder["state"], holder["out"] = compiled(holder["state"], batch)
+        jax.block_until_ready(holder["out"])
 
+    run.latest = holder  # the state and outputs of the last call
     return run, {"compile_s": compile_s, "cached_s": cached_s}
 
 
@@ -203,14 +237,17 @@ def torch_step(config, net, batch, channels_last: bool, bf16: bool, threads: int
 # --------------------------------------------------------------------------------------------
 
 
-def interleaved(fns: dict, repeats: int, families: dict[str, list[str]]) -> dict[str, list]:
-    """Seconds of each call of each fn, one call of each per round (after one warm-up).
+def interleaved(
+    fns: dict, repeats: int, families: dict[str, list[str]], warmup: int = 1
+) -> dict[str, list]:
+    """Seconds of each call of each fn, one call of each per round (after `warmup` calls each).
 
     After the first round, a fn of a family (names whose fastest is what counts) more than
     `PRUNE` times slower than the family's fastest is dropped: it cannot be the fastest.
     """
-    for fn in fns.values():
-        fn()
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
     times = {name: [] for name in fns}
     active = list(fns)
     for round_ in range(repeats):
@@ -306,6 +343,116 @@ def convolution_calls(jaxpr, times: int = 1, calls=None) -> dict:
     return calls
 
 
+def layer_convolutions(config, params, algorithms=winograd.ALGORITHMS) -> list[dict]:
+    """The forward convolutions of one predictor step (`predictor.step` traced under `direct`),
+    one entry per distinct form: `{"lhs": [B, H, W, I], "rhs": [kh, kw, I, O], "out": [B, Ho,
+    Wo, O], "stride": s, "padding": ((top, bottom), (left, right)), "calls": per train step,
+    "tile": {algorithm: Winograd's output tile m, or None for direct}}` for each of `algorithms`
+    (values of `model.conv_algorithm`), as `vtjax.winograd.tile_size` decides for `layers.conv`
+    (stride-1 "SAME" convolutions with odd square kernels). Inputs smaller than the kernel, which
+    `layers.conv2d` pads explicitly, appear as VALID convolutions and count as direct: `auto`
+    never picks them, `winograd` does (`algorithm_choice` then refuses)."""
+    direct = config_lib.replace(config, model={"conv_algorithm": "direct"})
+    b, size = config.train.batch_size, config.data.image_size
+    frame = jnp.zeros((b, size, size, 3))
+    action = jnp.zeros((b, config.model.action_dim))
+    state = predictor.zero_state(direct, b)
+    jaxpr = jax.make_jaxpr(predictor.step, static_argnums=1)(
+        params, direct, state, frame, frame, action
+    )
+    dtype = jnp.dtype(config.model.compute_dtype)
+    found = []
+    for eqn, calls in convolution_calls(jaxpr.jaxpr).values():
+        lhs, rhs = (list(v.aval.shape) for v in eqn.invars)
+        stride = eqn.params["window_strides"][0]
+        padding = tuple(map(tuple, eqn.params["padding"]))
+        kh, kw = rhs[:2]
+        same = kh == kw and padding == ((kh // 2, kh // 2),) * 2
+        found.append({
+            "lhs": lhs, "rhs": rhs, "out": list(eqn.outvars[0].aval.shape), "stride": stride,
+            "padding": padding, "calls": calls * (config.data.seq_len - 1),
+            "tile": {
+                algorithm: winograd.tile_size(algorithm, kh, stride, *lhs[1:], dtype) if same
+                else None
+                for algorithm in algorithms
+            },
+        })  # fmt: skip
+    return found
+
+
+def convolution_flop(layer: dict, m: int | None) -> float:
+    """FLOPs of one call's forward, input gradient and weight gradient (each the same count),
+    2 per multiply-add, as the algorithm executes them: direct, B Ho Wo kh kw I O multiply-adds
+    per pass; Winograd F(m x m, r x r) (`m`), its per-point matmuls `[P, T, I] x [P, I, O]`, P =
+    (m + r - 1)^2 points and T = B ceil(Ho/m) ceil(Wo/m) tiles (transforms not counted)."""
+    b, ho, wo, o = layer["out"]
+    kh, kw, i, _ = layer["rhs"]
+    if m is None:
+        return 3 * 2 * b * ho * wo * kh * kw * i * o
+    tiles = b * -(-ho // m) * -(-wo // m)
+    return 3 * 2 * (m + kh - 1) ** 2 * tiles * i * o
+
+
+def value_and_vjp(conv):
+    """(y, dx, dw) of `conv(x, w)` for the cotangent g, one jitted function."""
+
+    def run(x, w, g):
+        y, pullback = jax.vjp(conv, x, w)
+        return (y, *pullback(g))
+
+    return compiler.jit(run)
+
+
+def layer_function(layer: dict, m: int | None):
+    """The layer's convolution as the train step runs it: `layers.conv2d` (its custom VJP) for
+    the direct form, `winograd.conv2d_same` (autodiff's gradient) for F(m x m)."""
+    if m is None:
+        return value_and_vjp(lambda x, w: layers.conv2d(x, w, layer["stride"], layer["padding"]))
+    return value_and_vjp(lambda x, w: winograd.conv2d_same(x, w, m))
+
+
+def convolutions_alone(found: list[dict], rounds: int) -> dict:
+    """Seconds per train step of the convolutions of `layer_convolutions`, per algorithm: each
+    distinct layer's output and both gradients (`layer_function`) timed alone, its forms
+    interleaved over `rounds` rounds after a warm-up (medians), times its calls; with the FLOPs
+    of `convolution_flop` and XLA's count of the same programs."""
+    rng = np.random.default_rng(0)
+    fns, operands, xla_flop = {}, {}, {}
+    for n, layer in enumerate(found):
+        operands[n] = tuple(
+            jnp.asarray(rng.standard_normal(shape), jnp.float32)
+            for shape in (layer["lhs"], layer["rhs"], layer["out"])
+        )
+        for m in set(layer["tile"].values()):
+            compiled = layer_function(layer, m).lower(*operands[n]).compile()
+            cost = compiled.cost_analysis()
+            xla_flop[n, m] = float((cost[0] if isinstance(cost, list) else cost).get("flops", 0))
+            fns[n, m] = compiled
+            jax.block_until_ready(compiled(*operands[n]))
+    times = collections.defaultdict(list)
+    for _ in range(rounds):
+        for (n, m), fn in fns.items():
+            start = time.perf_counter()
+            jax.block_until_ready(fn(*operands[n]))
+            times[n, m].append(time.perf_counter() - start)
+    out = {}
+    for algorithm in found[0]["tile"]:
+        seconds = flop = xla = 0.0
+        for n, layer in enumerate(found):
+            m = layer["tile"][algorithm]
+            seconds += statistics.median(times[n, m]) * layer["calls"]
+            flop += convolution_flop(layer, m) * layer["calls"]
+            xla += xla_flop[n, m] * layer["calls"]
+        out[algorithm] = {
+            "seconds": seconds,
+            "gflop": flop / 1e9,
+            "xla_gflop": xla / 1e9,
+            "gflops": flop / seconds / 1e9,
+        }
+    out["distinct"], out["rounds"] = len(found), rounds
+    return out
+
+
 def convolution_profile(config, params, batch, step_s: float, top: int = 8) -> dict:
     """Seconds the JAX train step spends in convolutions: each distinct convolution of the
     step's program compiled alone (with the project's compiler options), timed (median of 3
@@ -364,36 +511,75 @@ def torch_convolution_profile(run) -> dict:
     return {"seconds": seconds, "profiled_step_s": step_s, "share_of_step": seconds / step_s}
 
 
-def run_case(name: str, args) -> dict:
+def algorithm_choice(config, found: list[dict], algorithm: str) -> str:
+    """What `algorithm` picks, as a run's metadata records it (`predictor.conv_algorithms`),
+    checked against the layers `convolutions_alone` times as Winograd (an error if they
+    disagree)."""
+    configured = config_lib.replace(config, model={"conv_algorithm": algorithm})
+    choices = list(predictor.conv_algorithms(configured).values())
+    picked = [c for c in choices if c != "direct"]
+    frames = config.data.seq_len - 1
+    per_frame = sum(f["calls"] for f in found if f["tile"][algorithm]) // frames
+    if per_frame != len(picked):
+        raise RuntimeError(
+            f"{algorithm}: predictor.conv_algorithms picks Winograd for {len(picked)} "
+            f"convolutions, layer_convolutions for {per_frame} per step"
+        )
+    kinds = ", ".join(sorted(set(picked)))
+    return f"{kinds or 'direct'} for {len(picked)} of {len(choices)} gate convolutions"
+
+
+def run_case(name: str, args, cpu: dict) -> dict:
     config = case_config(name)
     batch = make_batch(config)
     torch.manual_seed(0)
     net = torch_ref.Predictor(config)
     params = convert.params_from_torch(net.state_dict(), config)  # the same weights
     m, b = config.model, config.train.batch_size
+    found = layer_convolutions(config, params, args.algorithms)
+    picks = {a: algorithm_choice(config, found, a) for a in args.algorithms if a != "direct"}
     print(f"case {name}: {config.data.image_size}x{config.data.image_size}, batch {b}, "
-          f"width {m.width}, {config.data.seq_len} frames", flush=True)  # fmt: skip
+          f"width {m.width}, {config.data.seq_len} frames, on {cpu['model']}"
+          + "".join(f"; {a}: {p}" for a, p in picks.items()), flush=True)  # fmt: skip
     peak_before = matmul_peak_gflops()
-    gflop = step_gflop(config, params, batch)
 
-    jax_f32, compile_s = jax_step(config, params, batch)
-    fns = {"jax": jax_f32}
-    compile_bf16_s = {"compile_s": None}
+    fns, compile_s = {}, {}
+    for algorithm in args.algorithms:
+        same = algorithm != "direct" and not any(f["tile"][algorithm] for f in found)
+        if same and "direct" in args.algorithms:
+            continue  # the same program as direct
+        configured = config_lib.replace(config, model={"conv_algorithm": algorithm})
+        fns[f"jax/{algorithm}"], compile_s[algorithm] = jax_step(configured, params, batch)
+        _progress(f"compiled the JAX step, {algorithm}")
     if args.bf16:
         mixed = config_lib.replace(config, model={"compute_dtype": "bfloat16"})
-        fns["jax_bf16"], compile_bf16_s = jax_step(mixed, params, batch)
+        fns["jax_bf16"], compile_s["bf16"] = jax_step(mixed, params, batch)
     families = {"torch": [], "torch_bf16": []}
+    probe = torch_thread_probe(config, net, batch, args.torch_threads)
+    kept = [n for n in args.torch_threads if probe[n] <= PRUNE * min(probe.values())]
+    if len(probe) > 1:
+        print(
+            "  PyTorch thread probe (a forward pass over "
+            f"{config.train.context_frames + 1} frames): "
+            + ", ".join(f"{n} threads {s:.2f} s" for n, s in probe.items())
+            + f"; timing {kept} (over {PRUNE}x the fastest cannot be the fastest)",
+            flush=True,
+        )
     for bf16 in (False, True) if args.bf16 else (False,):
         family = "torch_bf16" if bf16 else "torch"
-        for layout in LAYOUTS:
-            for threads in args.torch_threads:
+        for layout in args.torch_layouts:
+            for threads in kept:
                 variant = f"{family}/{layout}/{threads}"
                 families[family].append(variant)
                 fns[variant] = _with_weights(net, config, batch, layout, bf16, threads)
     families = {k: v for k, v in families.items() if v}
     load_before, cpu_before = os.getloadavg()[0], cpu_times()
-    times = interleaved(fns, args.repeats, families)
+    warmup, repeats = args.rounds[name]
+    times = interleaved(fns, repeats, families, warmup)
     load_after, cpu_after = os.getloadavg()[0], cpu_times()
+    _progress("timed the train steps")
+    alone = convolutions_alone(found, args.conv_rounds)
+    _progress("timed the convolutions alone")
     peak = max(peak_before, matmul_peak_gflops())
     median = {name: statistics.median(ts) for name, ts in times.items()}
 
@@ -403,30 +589,50 @@ def run_case(name: str, args) -> dict:
         return median[variant], layout, int(threads)
 
     torch_s, layout, threads = fastest("torch")
+    steps = {}
+    for algorithm in args.algorithms:
+        timed = algorithm if f"jax/{algorithm}" in fns else "direct"
+        step_s = median[f"jax/{timed}"]
+        conv = alone[algorithm]
+        steps[algorithm] = {
+            "same_program_as": None if timed == algorithm else timed,
+            "jax_step_s": step_s,
+            "ratio": step_s / torch_s,
+            "jax_times_s": times[f"jax/{timed}"],
+            "loss_after_timed_calls": float(fns[f"jax/{timed}"].latest["out"]["loss"]),
+            "compile_s": compile_s[timed]["compile_s"],
+            "cached_compile_s": compile_s[timed]["cached_s"],
+            "convolutions_alone_s": conv["seconds"],
+            "convolutions_share_of_step": conv["seconds"] / step_s,
+            "convolution_gflop": conv["gflop"],
+            "convolution_xla_gflop": conv["xla_gflop"],
+            "convolutions_alone_gflops": conv["gflops"],
+            "step_gflops": conv["gflop"] / step_s,
+        }
     row = {
+        "cpu": cpu,
         "image_size": config.data.image_size,
         "batch": b,
         "width": m.width,
-        "jax_step_s": median["jax"],
+        "choices": picks,
+        "algorithms": steps,
         "torch_step_s": torch_s,
-        "ratio": median["jax"] / torch_s,
         "goal": GOAL,
         "torch_layout": layout,
         "torch_threads": threads,
         "torch_variants_s": {v.removeprefix("torch/"): median[v] for v in families["torch"]},
-        "jax_compile_s": compile_s["compile_s"],
-        "jax_cached_compile_s": compile_s["cached_s"],
-        "gflop_per_step": gflop,
-        "jax_gflops": gflop / median["jax"],
-        "torch_gflops": gflop / torch_s,
         "matmul_peak_gflops": peak,
         "load_average": [load_before, load_after],
         "cpu_steal": steal_share(cpu_before, cpu_after),
-        "repeats": args.repeats,
-        "jax_times_s": times["jax"],
+        "repeats": repeats,
+        "warmup": warmup,
+        "torch_thread_probe_s": probe,
+        "conv_rounds": args.conv_rounds,
+        "distinct_convolutions": alone["distinct"],
     }
     if args.bf16:
         torch16_s, layout16, threads16 = fastest("torch_bf16")
+        first = args.algorithms[0]
         row["bf16"] = {
             "jax_step_s": median["jax_bf16"],
             "torch_step_s": torch16_s,
@@ -436,9 +642,9 @@ def run_case(name: str, args) -> dict:
             "torch_variants_s": {
                 v.removeprefix("torch_bf16/"): median[v] for v in families["torch_bf16"]
             },
-            "jax_vs_jax_f32": median["jax_bf16"] / median["jax"],
+            "jax_vs_jax_f32": median["jax_bf16"] / steps[first]["jax_step_s"],
             "torch_vs_torch_f32": torch16_s / torch_s,
-            "jax_compile_s": compile_bf16_s["compile_s"],
+            "jax_compile_s": compile_s["bf16"]["compile_s"],
         }
     if args.compile_seq_lens:
         row["jax_compile_s_by_seq_len"] = {
@@ -447,14 +653,48 @@ def run_case(name: str, args) -> dict:
             ]
             for t in args.compile_seq_lens
         }
-    if args.profile == "always" or (args.profile == "auto" and row["ratio"] > GOAL):
-        row["jax_profile"] = profile_step(jax_f32)
-        row["jax_convolutions"] = convolution_profile(config, params, batch, median["jax"])
+    direct_ratio = steps.get("direct", {}).get("ratio", 0.0)
+    if args.profile == "always" or (args.profile == "auto" and direct_ratio > GOAL):
+        direct_step = fns["jax/direct"]
+        row["jax_profile"] = profile_step(direct_step)
+        row["jax_convolutions"] = convolution_profile(
+            config, params, batch, steps["direct"]["jax_step_s"]
+        )
         row["torch_convolutions"] = torch_convolution_profile(fns[f"torch/{layout}/{threads}"])
         # The ratio if everything but JAX's convolutions took no time.
         row["convolution_bound_ratio"] = row["jax_convolutions"]["seconds"] / torch_s
+        _progress("profiled")
     print_row(name, row)
     return row
+
+
+START = time.perf_counter()
+
+
+def _progress(what: str) -> None:
+    print(f"  [{time.perf_counter() - START:6.0f} s] {what}", flush=True)
+
+
+def torch_thread_probe(config, net, batch, threads: list[int]) -> dict[int, float]:
+    """Seconds of one PyTorch forward pass without gradients (NCHW) over the first context + 1
+    frames, at each thread count: a test, at a tenth of a step's cost, of whether PyTorch's
+    threads pay on this machine now. On a loaded one its OpenMP threads spin at every
+    operation's barrier: with two niced jobs on the 2-core EPYC, 2 threads took 7-10x the
+    time of 1 for the quickstart's train step."""
+    short = config_lib.replace(config, data={"seq_len": config.train.context_frames + 1})
+    frames = {k: v[:, : short.data.seq_len] for k, v in batch.items()}
+    copy = torch_ref.Predictor(config)
+    copy.load_state_dict(net.state_dict())
+    seconds = {}
+    for n in threads:
+        torch.set_num_threads(n)
+        start = time.perf_counter()
+        with torch.no_grad():
+            torch_ref.loss(
+                copy, torch_batch(frames, False), short, context_frames=short.data.seq_len - 1
+            )
+        seconds[n] = time.perf_counter() - start
+    return seconds
 
 
 def _with_weights(net, config, batch, layout: str, bf16: bool, threads: int):
@@ -470,17 +710,27 @@ def _variants(times: dict) -> str:
 
 def print_row(name: str, row: dict) -> None:
     print(
-        f"  float32 train step: JAX {row['jax_step_s']:.3f} s, PyTorch {row['torch_step_s']:.3f} s "
-        f"({row['torch_layout']}, {row['torch_threads']} threads), JAX/PyTorch "
-        f"{row['ratio']:.2f} (goal {GOAL})\n"
-        f"  PyTorch variants: {_variants(row['torch_variants_s'])}\n"
-        f"  {row['gflop_per_step']:.1f} GFLOP/step: JAX {row['jax_gflops']:.1f}, PyTorch "
-        f"{row['torch_gflops']:.1f} GFLOP/s; matmul peak {row['matmul_peak_gflops']:.0f} GFLOP/s\n"
-        f"  JAX compile {row['jax_compile_s']:.1f} s (from the compilation cache "
-        f"{row['jax_cached_compile_s']:.1f} s); load average "
-        f"{row['load_average'][0]:.1f} -> {row['load_average'][1]:.1f}"
+        f"  {name} on {row['cpu']['model']} ({row['cpu']['cores']} cores, {row['cpu']['vector']}): "
+        f"PyTorch {row['torch_step_s']:.3f} s ({row['torch_layout']}, {row['torch_threads']} "
+        f"threads; variants: {_variants(row['torch_variants_s'])}); matmul peak "
+        f"{row['matmul_peak_gflops']:.0f} GFLOP/s; load average {row['load_average'][0]:.1f} -> "
+        f"{row['load_average'][1]:.1f}"
         + ("" if row["cpu_steal"] is None else f"; CPU steal {100 * row['cpu_steal']:.0f} %")
     )
+    for algorithm, r in row["algorithms"].items():
+        same = f" (the same program as {r['same_program_as']})" if r["same_program_as"] else ""
+        print(
+            f"  {algorithm}{same}: float32 train step JAX {r['jax_step_s']:.3f} s, JAX/PyTorch "
+            f"{r['ratio']:.2f} (goal {GOAL}); loss after the timed calls "
+            f"{r['loss_after_timed_calls']:.7g}\n"
+            f"    convolutions alone {r['convolutions_alone_s']:.3f} s "
+            f"({100 * r['convolutions_share_of_step']:.0f} % of the step), "
+            f"{r['convolution_gflop']:.1f} GFLOP executed (XLA counts "
+            f"{r['convolution_xla_gflop']:.1f}): {r['convolutions_alone_gflops']:.0f} GFLOP/s "
+            f"alone, {r['step_gflops']:.0f} GFLOP/s over the step\n"
+            f"    compile {r['compile_s']:.1f} s cold, {r['cached_compile_s']:.1f} s from the "
+            f"compilation cache"
+        )
     if "bf16" in row:
         r = row["bf16"]
         print(
@@ -495,9 +745,10 @@ def print_row(name: str, row: dict) -> None:
     if "jax_convolutions" in row:
         c, t = row["jax_convolutions"], row["torch_convolutions"]
         print(
-            f"  JAX convolutions, each timed alone x its calls ({c['calls']} calls, "
-            f"{c['distinct']} distinct): {c['seconds']:.3f} s = {100 * c['share_of_step']:.0f} % "
-            f"of the JAX step, {c['gflop']:.1f} GFLOP at {c['gflops']:.0f} GFLOP/s\n"
+            f"  direct step's convolution primitives, each timed alone x its calls ({c['calls']} "
+            f"calls, {c['distinct']} distinct): {c['seconds']:.3f} s = "
+            f"{100 * c['share_of_step']:.0f} % of the JAX step, {c['gflop']:.1f} GFLOP at "
+            f"{c['gflops']:.0f} GFLOP/s\n"
             f"  PyTorch convolutions (its profiler): {t['seconds']:.3f} s = "
             f"{100 * t['share_of_step']:.0f} % of a profiled step of {t['profiled_step_s']:.3f} s\n"
             f"  JAX convolutions alone / PyTorch step: {row['convolution_bound_ratio']:.2f} "
@@ -517,48 +768,111 @@ def print_row(name: str, row: dict) -> None:
             print(f"    {op:40} {100 * share:5.1f} %")
 
 
-def parse(argv: list[str]) -> argparse.Namespace:
+def _list(kind):
+    return lambda text: [kind(v) for v in text.split(",") if v]
+
+
+def parse(argv: list[str], cpu: dict) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--cases", default="64,256,quickstart", help="comma-separated")
-    parser.add_argument("--repeats", type=int, default=3, help="interleaved timed rounds")
+    parser.add_argument("--cases", type=_list(str), default=["quickstart", "64", "256"])
+    parser.add_argument(
+        "--repeats", type=int, help="interleaved timed rounds (default per case: ROUNDS)"
+    )
+    parser.add_argument(
+        "--warmup", type=int, help="untimed calls of each step first (default per case: ROUNDS)"
+    )
+    parser.add_argument(
+        "--conv-rounds", type=int, default=3, help="interleaved rounds of the convolutions alone"
+    )
+    parser.add_argument(
+        "--algorithms",
+        type=_list(str),
+        default=["direct", "auto"],
+        help=f"model.conv_algorithm values to time, of {winograd.ALGORITHMS}",
+    )
     parser.add_argument(
         "--json",
         help='write {"64": {...}, "256": {...}, "quickstart": {...}}; cases of an existing FILE '
         "that are not run now are kept",
     )
-    parser.add_argument("--no-bf16", dest="bf16", action="store_false", help="skip the bf16 row")
+    parser.add_argument(
+        "--bf16",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="the bfloat16 row; auto: only on a CPU with bfloat16 instructions",
+    )
+    parser.add_argument("--no-bf16", dest="bf16", action="store_const", const="off")
     parser.add_argument(
         "--compile-seq-lens",
-        type=lambda s: [int(t) for t in s.split(",")] if s else [],
+        type=_list(int),
         default=[],
         help="also compile the JAX train step at these sequence lengths, e.g. 8,30",
     )
-    parser.add_argument("--profile", choices=("auto", "always", "never"), default="auto")
+    parser.add_argument(
+        "--profile",
+        choices=("never", "auto", "always"),
+        default="never",
+        help="the full per-convolution profile of the direct step (auto: above the goal)",
+    )
+    parser.add_argument("--torch-layouts", type=_list(str), default=["nchw"], help=f"of {LAYOUTS}")
     parser.add_argument(
         "--torch-threads",
-        type=lambda s: [int(t) for t in s.split(",")],
+        type=_list(int),
         default=sorted({os.cpu_count(), 1}, reverse=True),
-        help="PyTorch thread counts to try (default: the cores and 1), e.g. 1",
+        help="PyTorch thread counts to try (default: the cores and 1; `torch_thread_probe` "
+        "drops the hopeless ones), e.g. 1",
     )
     args = parser.parse_args(argv)
-    args.cases = args.cases.split(",")
-    unknown = set(args.cases) - {"64", "256", "quickstart"}
-    if unknown:
-        parser.error(f"--cases: unknown {sorted(unknown)}; choose from 64, 256, quickstart")
+    for option, given, known in (
+        ("--cases", args.cases, ("64", "256", "quickstart")),
+        ("--algorithms", args.algorithms, winograd.ALGORITHMS),
+        ("--torch-layouts", args.torch_layouts, LAYOUTS),
+    ):
+        unknown = set(given) - set(known)
+        if unknown or not given:
+            parser.error(f"{option}: unknown {sorted(unknown)}; choose from {', '.join(known)}")
+    if args.bf16 == "auto":
+        args.bf16 = "on" if cpu["bf16"] else "off"
+        if not cpu["bf16"]:
+            print(
+                f"bfloat16 row skipped: {cpu['model']} has no bfloat16 instructions (none of "
+                f"{', '.join(BF16_FLAGS)} in /proc/cpuinfo), where both sides emulate it and "
+                "PyTorch's autocast step takes minutes; --bf16 on runs it"
+            )
+    args.bf16 = args.bf16 == "on"
+    args.rounds = {
+        case: (
+            ROUNDS[case][0] if args.warmup is None else args.warmup,
+            ROUNDS[case][1] if args.repeats is None else args.repeats,
+        )
+        for case in args.cases
+    }
     return args
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse(sys.argv[1:] if argv is None else argv)
+    cpu = cpu_description()
+    args = parse(sys.argv[1:] if argv is None else argv, cpu)
     print(
-        f"jax {jax.__version__} ({jax.devices()[0].platform}), torch {torch.__version__} "
-        f"(threads: {args.torch_threads}), compiler options {compiler.describe()}"
+        f"{cpu['model']}, {cpu['cores']} cores, {cpu['vector']}, bfloat16 instructions: "
+        f"{', '.join(cpu['bf16']) or 'none'}; jax {jax.__version__} "
+        f"({jax.devices()[0].platform}), torch {torch.__version__}, compiler options "
+        f"{compiler.describe()}\n"
+        f"cases {','.join(args.cases)}; JAX conv algorithms {','.join(args.algorithms)}; PyTorch "
+        f"layouts {','.join(args.torch_layouts)}, threads {args.torch_threads}; (warm-ups, "
+        f"interleaved timed rounds) per case: "
+        + ", ".join(f"{c} {rounds}" for c, rounds in args.rounds.items())
+        + " (shortened to fit 20 minutes; --warmup, --repeats); convolutions alone "
+        f"{args.conv_rounds} rounds; "
+        f"full per-convolution profile: {args.profile} (--profile always to add it)",
+        flush=True,
     )
     with tempfile.TemporaryDirectory(prefix="vs-torch-xla-cache-") as cache:
         # An empty cache of this process's own: the first compile of each program is a real
         # compilation, the second a load (what a later run with the same config does).
         jax.config.update("jax_compilation_cache_dir", cache)
-        results = {name: run_case(name, args) for name in args.cases}
+        results = {name: run_case(name, args, cpu) for name in args.cases}
+    _progress("done")
     if args.json:
         path = pathlib.Path(args.json)
         # Cases measured by earlier runs stay; the cases run now replace theirs.

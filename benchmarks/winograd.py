@@ -44,53 +44,30 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from vs_torch import (  # noqa: E402
     case_config,
-    convolution_calls,
     initial_state,
     interleaved,
     jax_step,
+    layer_convolutions,
     make_batch,
+    value_and_vjp,
 )
 
-from vtjax import compiler, layers, predictor, train_step, winograd  # noqa: E402
 from vtjax import config as config_lib  # noqa: E402
+from vtjax import layers, train_step, winograd  # noqa: E402
 from vtjax import model as model_lib  # noqa: E402
 
 
 def same_stride1_convolutions(config) -> list[dict]:
     """`[{"lhs": [B, H, W, I], "rhs": [r, r, I, O], "calls": per step}]` of one predictor step's
-    forward pass: the stride-1 "SAME" convolutions with an odd square kernel of 3 or more."""
+    forward pass: the stride-1 "SAME" convolutions with an odd square kernel of 3 or more (those
+    `model.conv_algorithm=winograd` runs as Winograd)."""
     params = model_lib.init_params(config, jax.random.key(0))
-    b, s = config.train.batch_size, config.data.image_size
-    frame = jnp.zeros((b, s, s, 3))
-    action = jnp.zeros((b, config.model.action_dim))
-    state = predictor.zero_state(config, b)
-    jaxpr = jax.make_jaxpr(predictor.step, static_argnums=1)(
-        params, config, state, frame, frame, action
-    )
-    found = []
-    for eqn, calls in convolution_calls(jaxpr.jaxpr).values():
-        lhs, rhs = (v.aval.shape for v in eqn.invars)
-        r = rhs[0]
-        pad = ((r // 2, r // 2), (r // 2, r // 2))
-        if (
-            r >= 3
-            and r % 2
-            and rhs[1] == r
-            and tuple(eqn.params["window_strides"]) == (1, 1)
-            and tuple(map(tuple, eqn.params["padding"])) == pad
-        ):
-            found.append({"lhs": list(lhs), "rhs": list(rhs), "calls": calls})
-    return found
-
-
-def value_and_vjp(conv):
-    """(y, dx, dw) of `conv(x, w)` for the cotangent g, one jitted function."""
-
-    def run(x, w, g):
-        y, pullback = jax.vjp(conv, x, w)
-        return (y, *pullback(g))
-
-    return compiler.jit(run)
+    frames = config.data.seq_len - 1
+    return [
+        {"lhs": f["lhs"], "rhs": f["rhs"], "calls": f["calls"] // frames}
+        for f in layer_convolutions(config, params, ("winograd",))
+        if f["tile"]["winograd"]
+    ]
 
 
 def direct(x, w):

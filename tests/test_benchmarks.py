@@ -4,9 +4,11 @@ runs, through inner jaxprs and scan bodies, as the program was built to run them
 from __future__ import annotations
 
 import importlib.util
+import math
 import pathlib
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import pytest
 from jax import lax
@@ -59,3 +61,85 @@ def test_convolution_calls_refuses_a_convolution_without_a_static_count():
     jaxpr = jax.make_jaxpr(program)(jnp.ones((1, 8, 8, 2)), True).jaxpr
     with pytest.raises(ValueError, match="inside a cond"):
         vs_torch.convolution_calls(jaxpr)
+
+
+def _batched_dot_flop(jaxpr) -> float:
+    """2 x the multiply-adds of every batched dot_general of a jaxpr (and its inner jaxprs),
+    from its operand shapes: batch x rows x contracted (the lhs) times the rhs's free
+    dimensions. Unbatched ones (a Winograd filter transform's) are left out."""
+    total = 0
+    for eqn in jaxpr.eqns:
+        if eqn.primitive is lax.dot_general_p and eqn.params["dimension_numbers"][1][0]:
+            (_, rhs_contract), (_, rhs_batch) = eqn.params["dimension_numbers"]
+            lhs, rhs = (v.aval.shape for v in eqn.invars)
+            free = [d for i, d in enumerate(rhs) if i not in (*rhs_contract, *rhs_batch)]
+            total += 2 * math.prod(lhs) * math.prod(free)
+        for sub in _inner(eqn):
+            total += _batched_dot_flop(sub)
+    return total
+
+
+def _inner(eqn):
+    for value in eqn.params.values():
+        if isinstance(value, jax.extend.core.ClosedJaxpr):
+            yield value.jaxpr
+        elif isinstance(value, jax.extend.core.Jaxpr):
+            yield value
+
+
+def _layer(lhs, rhs, stride, padding):
+    out = jax.eval_shape(
+        lambda x, w: lax.conv_general_dilated(
+            x, w, (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC")
+        ),
+        jax.ShapeDtypeStruct(lhs, jnp.float32),
+        jax.ShapeDtypeStruct(rhs, jnp.float32),
+    ).shape
+    return {"lhs": list(lhs), "rhs": list(rhs), "out": list(out), "stride": stride,
+            "padding": padding}  # fmt: skip
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_direct_convolution_flop_is_xla_count_of_forward_and_both_gradients(stride):
+    """Without padding XLA's cost analysis counts every multiply-add of the convolution the
+    formula counts; the train step runs the forward, the input and the weight gradient."""
+    vs_torch = _vs_torch()
+    layer = _layer((2, 11, 9, 3), (3, 3, 3, 5), stride, ((0, 0), (0, 0)))
+    x, w = jnp.ones(layer["lhs"]), jnp.ones(layer["rhs"])
+    cost = jax.jit(lambda x, w: _conv_with(x, w, stride)).lower(x, w).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    assert vs_torch.convolution_flop(layer, None) == 3 * cost["flops"]
+
+
+def _conv_with(x, w, stride):
+    dimensions = ("NHWC", "HWIO", "NHWC")
+    return lax.conv_general_dilated(x, w, (stride, stride), "VALID", dimension_numbers=dimensions)
+
+
+@pytest.mark.parametrize("m, size", [(2, 7), (4, 9), (4, 4)])
+def test_winograd_flop_counts_the_matmuls_winograd_runs(m, size):
+    """The count for F(m x m, 5x5) equals the per-point matmuls in the program of
+    `winograd.conv2d_same`'s output and both gradients (edge tiles included)."""
+    from vtjax import winograd
+
+    vs_torch = _vs_torch()
+    layer = _layer((2, size, size, 3), (5, 5, 3, 4), 1, ((2, 2), (2, 2)))
+    x, w, g = jnp.ones(layer["lhs"]), jnp.ones(layer["rhs"]), jnp.ones(layer["out"])
+
+    def value_and_vjp(x, w, g):
+        y, pullback = jax.vjp(lambda a, b: winograd.conv2d_same(a, b, m), x, w)
+        return y, *pullback(g)
+
+    jaxpr = jax.make_jaxpr(value_and_vjp)(x, w, g).jaxpr
+    assert vs_torch.convolution_flop(layer, m) == _batched_dot_flop(jaxpr)
+
+
+def test_cpu_description_reads_the_model_and_the_bf16_flags():
+    vs_torch = _vs_torch()
+    info = "processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu sse avx2 fma\n"
+    amx = "model name\t: Intel Xeon\nflags\t: avx2 avx512f avx512_bf16 amx_bf16\n"
+    assert vs_torch.cpu_description(info) | {"cores": 0} == {
+        "model": "AMD EPYC", "cores": 0, "vector": "AVX2", "bf16": [],
+    }  # fmt: skip
+    described = vs_torch.cpu_description(amx)
+    assert (described["vector"], described["bf16"]) == ("AVX-512", ["avx512_bf16", "amx_bf16"])
