@@ -347,11 +347,11 @@ def layer_convolutions(config, params, algorithms=winograd.ALGORITHMS) -> list[d
     """The forward convolutions of one predictor step (`predictor.step` traced under `direct`),
     one entry per distinct form: `{"lhs": [B, H, W, I], "rhs": [kh, kw, I, O], "out": [B, Ho,
     Wo, O], "stride": s, "padding": ((top, bottom), (left, right)), "calls": per train step,
+    "same_lhs": the input of a stride-1 "SAME" convolution with an odd square kernel or None,
     "tile": {algorithm: Winograd's output tile m, or None for direct}}` for each of `algorithms`
-    (values of `model.conv_algorithm`), as `vtjax.winograd.tile_size` decides for `layers.conv`
-    (stride-1 "SAME" convolutions with odd square kernels). Inputs smaller than the kernel, which
-    `layers.conv2d` pads explicitly, appear as VALID convolutions and count as direct: `auto`
-    never picks them, `winograd` does (`algorithm_choice` then refuses)."""
+    (values of `model.conv_algorithm`), as `vtjax.winograd.tile_size` decides for `layers.conv`.
+    An input smaller than the kernel, which `layers.conv2d` pads explicitly, appears as a VALID
+    convolution of the padded input; its "SAME" input is `[B, Ho, Wo, I]`."""
     direct = config_lib.replace(config, model={"conv_algorithm": "direct"})
     b, size = config.train.batch_size, config.data.image_size
     frame = jnp.zeros((b, size, size, 3))
@@ -366,14 +366,20 @@ def layer_convolutions(config, params, algorithms=winograd.ALGORITHMS) -> list[d
         lhs, rhs = (list(v.aval.shape) for v in eqn.invars)
         stride = eqn.params["window_strides"][0]
         padding = tuple(map(tuple, eqn.params["padding"]))
+        out = list(eqn.outvars[0].aval.shape)
         kh, kw = rhs[:2]
-        same = kh == kw and padding == ((kh // 2, kh // 2),) * 2
+        same_lhs = None
+        if kh == kw and kh % 2 and stride == 1:
+            if padding == ((kh // 2, kh // 2),) * 2:
+                same_lhs = lhs
+            elif padding == ((0, 0), (0, 0)) and lhs[1:3] == [n + kh - 1 for n in out[1:3]]:
+                same_lhs = [*out[:3], lhs[3]]  # padded explicitly by layers.conv2d
         found.append({
-            "lhs": lhs, "rhs": rhs, "out": list(eqn.outvars[0].aval.shape), "stride": stride,
-            "padding": padding, "calls": calls * (config.data.seq_len - 1),
+            "lhs": lhs, "rhs": rhs, "out": out, "stride": stride, "padding": padding,
+            "calls": calls * (config.data.seq_len - 1), "same_lhs": same_lhs,
             "tile": {
-                algorithm: winograd.tile_size(algorithm, kh, stride, *lhs[1:], dtype) if same
-                else None
+                algorithm: winograd.tile_size(algorithm, kh, stride, *same_lhs[1:], dtype)
+                if same_lhs else None
                 for algorithm in algorithms
             },
         })  # fmt: skip
@@ -419,22 +425,23 @@ def convolutions_alone(found: list[dict], rounds: int) -> dict:
     rng = np.random.default_rng(0)
     fns, operands, xla_flop = {}, {}, {}
     for n, layer in enumerate(found):
-        operands[n] = tuple(
-            jnp.asarray(rng.standard_normal(shape), jnp.float32)
-            for shape in (layer["lhs"], layer["rhs"], layer["out"])
-        )
         for m in set(layer["tile"].values()):
-            compiled = layer_function(layer, m).lower(*operands[n]).compile()
+            lhs = layer["lhs"] if m is None else layer["same_lhs"]  # Winograd pads itself
+            operands[n, m] = tuple(
+                jnp.asarray(rng.standard_normal(shape), jnp.float32)
+                for shape in (lhs, layer["rhs"], layer["out"])
+            )
+            compiled = layer_function(layer, m).lower(*operands[n, m]).compile()
             cost = compiled.cost_analysis()
             xla_flop[n, m] = float((cost[0] if isinstance(cost, list) else cost).get("flops", 0))
             fns[n, m] = compiled
-            jax.block_until_ready(compiled(*operands[n]))
+            jax.block_until_ready(compiled(*operands[n, m]))
     times = collections.defaultdict(list)
     for _ in range(rounds):
-        for (n, m), fn in fns.items():
+        for key, fn in fns.items():
             start = time.perf_counter()
-            jax.block_until_ready(fn(*operands[n]))
-            times[n, m].append(time.perf_counter() - start)
+            jax.block_until_ready(fn(*operands[key]))
+            times[key].append(time.perf_counter() - start)
     out = {}
     for algorithm in found[0]["tile"]:
         seconds = flop = xla = 0.0
@@ -561,7 +568,7 @@ def run_case(name: str, args, cpu: dict) -> dict:
         print(
             "  PyTorch thread probe (a forward pass over "
             f"{config.train.context_frames + 1} frames): "
-            + ", ".join(f"{n} threads {s:.2f} s" for n, s in probe.items())
+            + ", ".join(f"{_threads(n)} {s:.2f} s" for n, s in probe.items())
             + f"; timing {kept} (over {PRUNE}x the fastest cannot be the fastest)",
             flush=True,
         )
@@ -705,14 +712,21 @@ def _with_weights(net, config, batch, layout: str, bf16: bool, threads: int):
 
 
 def _variants(times: dict) -> str:
-    return ", ".join(f"{v.replace('/', ' ')} threads {s:.3f}" for v, s in times.items())
+    return ", ".join(
+        f"{v.split('/')[0]} {_threads(int(v.split('/')[1]))} {s:.3f} s" for v, s in times.items()
+    )
+
+
+def _threads(n: int) -> str:
+    return f"{n} thread{'s' * (n != 1)}"
 
 
 def print_row(name: str, row: dict) -> None:
     print(
         f"  {name} on {row['cpu']['model']} ({row['cpu']['cores']} cores, {row['cpu']['vector']}): "
-        f"PyTorch {row['torch_step_s']:.3f} s ({row['torch_layout']}, {row['torch_threads']} "
-        f"threads; variants: {_variants(row['torch_variants_s'])}); matmul peak "
+        f"PyTorch {row['torch_step_s']:.3f} s ({row['torch_layout']}, "
+        f"{_threads(row['torch_threads'])}; variants: {_variants(row['torch_variants_s'])}); "
+        f"matmul peak "
         f"{row['matmul_peak_gflops']:.0f} GFLOP/s; load average {row['load_average'][0]:.1f} -> "
         f"{row['load_average'][1]:.1f}"
         + ("" if row["cpu_steal"] is None else f"; CPU steal {100 * row['cpu_steal']:.0f} %")
@@ -736,7 +750,7 @@ def print_row(name: str, row: dict) -> None:
         print(
             f"  bfloat16: JAX {r['jax_step_s']:.3f} s ({r['jax_vs_jax_f32']:.2f}x its f32), "
             f"PyTorch autocast {r['torch_step_s']:.3f} s ({r['torch_vs_torch_f32']:.2f}x its f32, "
-            f"{r['torch_layout']}, {r['torch_threads']} threads), JAX/PyTorch {r['ratio']:.2f}\n"
+            f"{r['torch_layout']}, {_threads(r['torch_threads'])}), JAX/PyTorch {r['ratio']:.2f}\n"
             f"  PyTorch autocast variants: {_variants(r['torch_variants_s'])}"
         )
     if "jax_compile_s_by_seq_len" in row:
