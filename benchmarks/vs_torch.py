@@ -98,9 +98,11 @@ LAYOUTS = ("nchw", "channels_last")
 BF16_FLAGS = ("avx512_bf16", "amx_bf16")
 ROUNDS = {"quickstart": (1, 5), "64": (0, 1), "256": (0, 1)}
 """Per case, the default (untimed warm-up calls, timed rounds) of every step variant: what fits
-the whole default run in 20 minutes on a loaded 2-core machine (docs/speed.md). A paper-case
-step takes 30-100 s there, so each variant runs once, its first call; `--warmup` and
-`--repeats` set both for every case."""
+the whole default run in 20 minutes on a loaded 2-core machine (10-15 minutes measured on the
+EPYC of docs/speed.md). A paper-case step takes 20-80 s there, so each variant runs once, its
+first call, and a load that changes by the minute moves single calls by up to 2x: compare
+algorithms with `--repeats 3` (or `benchmarks/winograd.py --step`). `--warmup` and `--repeats`
+set both for every case."""
 
 
 def case_config(name: str, seq_len: int = SEQ_LEN) -> config_lib.Config:
@@ -240,7 +242,9 @@ def torch_step(config, net, batch, channels_last: bool, bf16: bool, threads: int
 def interleaved(
     fns: dict, repeats: int, families: dict[str, list[str]], warmup: int = 1
 ) -> dict[str, list]:
-    """Seconds of each call of each fn, one call of each per round (after `warmup` calls each).
+    """Seconds of each call of each fn, one call of each per round (after `warmup` calls each),
+    in reverse order every other round, so that a load that changes over the rounds does not
+    favour the fn that runs first.
 
     After the first round, a fn of a family (names whose fastest is what counts) more than
     `PRUNE` times slower than the family's fastest is dropped: it cannot be the fastest.
@@ -251,7 +255,7 @@ def interleaved(
     times = {name: [] for name in fns}
     active = list(fns)
     for round_ in range(repeats):
-        for name in active:
+        for name in active if round_ % 2 == 0 else active[::-1]:
             start = time.perf_counter()
             fns[name]()
             times[name].append(time.perf_counter() - start)

@@ -143,3 +143,20 @@ def test_cpu_description_reads_the_model_and_the_bf16_flags():
     }  # fmt: skip
     described = vs_torch.cpu_description(amx)
     assert (described["vector"], described["bf16"]) == ("AVX-512", ["avx512_bf16", "amx_bf16"])
+
+
+def test_layer_convolutions_finds_every_gate_including_the_explicitly_padded_one():
+    """The quickstart's fusion gate (a 5x5 kernel on a 4x4 map) is padded explicitly by
+    `layers.conv2d` and traced as a VALID convolution of an 8x8 input; `layer_convolutions`
+    still takes it for a "SAME" one of the 4x4 map, so it counts the gates that
+    `predictor.conv_algorithms` names: all nine under `winograd`, none under `auto`."""
+    from vtjax import model as model_lib
+
+    vs_torch = _vs_torch()
+    config = vs_torch.case_config("quickstart")
+    params = jax.eval_shape(lambda: model_lib.init_params(config, jax.random.key(0)))
+    found = vs_torch.layer_convolutions(config, params)
+    assert vs_torch.algorithm_choice(config, found, "winograd").endswith("9 of 9 gate convolutions")
+    assert vs_torch.algorithm_choice(config, found, "auto").startswith("direct for 0 of 9")
+    padded = [f for f in found if f["same_lhs"] and f["same_lhs"] != f["lhs"]]
+    assert [(f["lhs"][1:3], f["same_lhs"][1:3]) for f in padded] == [([8, 8], [4, 4])]
