@@ -1,6 +1,7 @@
 """The vtjax training step (JAX, jit) against its PyTorch reference (`vtjax.torch_ref`), eager.
 
-    python benchmarks/vs_torch.py [--cases quickstart,64,256] [--repeats 2] [--json FILE]
+    python benchmarks/vs_torch.py [--cases quickstart,64,256] [--warmup N] [--repeats N]
+        [--conv-rounds N] [--json FILE]
         [--algorithms direct,auto] [--bf16 auto|on|off] [--torch-layouts nchw,channels_last]
         [--torch-threads 2,1] [--compile-seq-lens 8,30] [--profile never|auto|always]
 
@@ -11,27 +12,30 @@ the paper cases, the config's for the quickstart. Every row names the CPU (/proc
 
 A train step is rollout, loss, gradient and Adam update on both sides (JAX:
 `vtjax.train_step.make_train_step`, the function train.py runs; PyTorch: `zero_grad`, loss,
-`backward`, `Adam.step`). Same weights (converted from the torch module), same batch, one process.
-JAX runs once per `model.conv_algorithm` of `--algorithms` (default `direct` and `auto`; where
-`auto` picks the direct convolution for every layer it is the same program, timed once).
-PyTorch runs in each layout of `--torch-layouts` (default NCHW, its contiguous layout, the
-fastest in every quiet run on the Xeon of docs/speed.md) with each thread count of
-`--torch-threads` (default: as many as cores; with 1 as well, on a machine that other processes
-load, where PyTorch's OpenMP threads spin at every operation's barrier); `torch_step_s` is the
-fastest of these variants and the row says which. The bf16 row sets JAX
-`model.compute_dtype=bfloat16` against PyTorch under `torch.autocast("cpu", torch.bfloat16)`;
-`--bf16 auto` runs it only on a CPU with bfloat16 instructions (`avx512_bf16` or `amx_bf16` in
-/proc/cpuinfo's flags): without them both sides emulate bfloat16 and a 64x64 autocast step takes
-minutes.
+`backward`, `Adam.step`). Same weights (converted from the torch module), same batch, one
+process. JAX runs once per `model.conv_algorithm` of `--algorithms` (default `direct` and
+`auto`; where `auto` picks the direct convolution for every layer it is the same program, timed
+once). PyTorch runs in each layout of `--torch-layouts` (default NCHW, its contiguous layout,
+the fastest in every quiet run on the Xeon of docs/speed.md) with each thread count of
+`--torch-threads` (default: as many as cores, and 1) that `torch_thread_probe` (a forward pass
+over 5 frames at each) finds within 1.5x the fastest: on a machine that other processes load,
+PyTorch's OpenMP threads spin at every operation's barrier and 2 threads can be many times
+slower than 1. `torch_step_s` is the fastest of the variants timed and the row says which. The
+bf16 row sets JAX `model.compute_dtype=bfloat16` against PyTorch under `torch.autocast("cpu",
+torch.bfloat16)`; `--bf16 auto` runs it only on a CPU with bfloat16 instructions (`avx512_bf16`
+or `amx_bf16` in /proc/cpuinfo's flags): without them both sides emulate bfloat16 and a 64x64
+autocast step takes minutes.
 
-Every variant is compiled/warmed once, then the variants run interleaved, one call each per
-round, for `--repeats` rounds; times are medians. A PyTorch variant more than 1.5x slower than
-the fastest of its precision in the first round is not run again (it cannot be the fastest).
-Each JAX train step is compiled twice, with an empty persistent compilation cache of the
-process's own: `compile_s` is tracing plus the real compilation, `cached_compile_s` tracing
-afresh plus the load from the cache, what a later run with the same config pays instead
-(`vtjax.compiler.cache_dir`). The JAX losses after the timed calls (the same number of steps
-from the same state) are printed per algorithm: they agree to float32 rounding.
+Every variant is compiled and warmed `--warmup` times, then the variants run interleaved, one
+call each per round, for `--repeats` rounds; times are medians. The defaults are per case
+(`ROUNDS`): a warm-up and 5 rounds for the quickstart, one call for the paper cases. A PyTorch
+variant more than 1.5x slower than the fastest of its precision in the first round is not run
+again (it cannot be the fastest). Each JAX train step is compiled twice, with an empty
+persistent compilation cache of the process's own: `compile_s` is tracing plus the real
+compilation, `cached_compile_s` tracing afresh plus the load from the cache, what a later run
+with the same config pays instead (`vtjax.compiler.cache_dir`). The JAX losses after the timed
+calls (the same number of steps from the same state) are printed per algorithm: they agree to
+float32 rounding.
 
 Convolutions alone (`convolutions_alone`): every distinct forward convolution of one predictor
 step (`layer_convolutions`), as one jitted function computing its output and both gradients
@@ -882,7 +886,8 @@ def main(argv: list[str] | None = None) -> int:
         + ", ".join(f"{c} {rounds}" for c, rounds in args.rounds.items())
         + " (shortened to fit 20 minutes; --warmup, --repeats); convolutions alone "
         f"{args.conv_rounds} rounds; "
-        f"full per-convolution profile: {args.profile} (--profile always to add it)",
+        f"full per-convolution profile: {args.profile}"
+        + (" (--profile always adds it)" if args.profile == "never" else ""),
         flush=True,
     )
     with tempfile.TemporaryDirectory(prefix="vs-torch-xla-cache-") as cache:
