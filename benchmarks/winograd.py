@@ -60,11 +60,11 @@ from vtjax import model as model_lib  # noqa: E402
 def same_stride1_convolutions(config) -> list[dict]:
     """`[{"lhs": [B, H, W, I], "rhs": [r, r, I, O], "calls": per step}]` of one predictor step's
     forward pass: the stride-1 "SAME" convolutions with an odd square kernel of 3 or more (those
-    `model.conv_algorithm=winograd` runs as Winograd)."""
+    `model.conv_algorithm=winograd` runs as Winograd), inputs smaller than the kernel included."""
     params = model_lib.init_params(config, jax.random.key(0))
     frames = config.data.seq_len - 1
     return [
-        {"lhs": f["lhs"], "rhs": f["rhs"], "calls": f["calls"] // frames}
+        {"lhs": f["same_lhs"], "rhs": f["rhs"], "calls": f["calls"] // frames}
         for f in layer_convolutions(config, params, ("winograd",))
         if f["tile"]["winograd"]
     ]
