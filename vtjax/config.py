@@ -95,6 +95,10 @@ class ModelConfig:
     `conv_algorithm` is how the stride-1 3x3 and 5x5 convolutions (the ConvLSTM gates) run:
     "direct", "winograd" (F(4x4, r x r) minimal filtering, fewer multiplies, more rounding) or
     "auto" (Winograd where it measured faster; docs/speed.md).
+    `peel_first_step` runs the rollout's first step, whose ConvLSTM states are all zero,
+    outside the scan without the zero hidden half of its gate convolutions: the same values,
+    3 % fewer FLOPs, a longer compile; it pays for the paper-sized models, not the quarter-width
+    CPU ones (docs/speed.md).
     """
 
     target: str = "vision"
@@ -117,6 +121,7 @@ class ModelConfig:
     remat: bool = False
     compute_dtype: str = "float32"
     conv_algorithm: str = "direct"
+    peel_first_step: bool = False
 
 
 @dataclasses.dataclass(frozen=True)

@@ -211,6 +211,29 @@ def test_conv_lstm_cell_matches_numpy_equations():
     np.testing.assert_allclose(out, want_out, atol=1e-4)
 
 
+def test_conv_lstm_from_the_none_state_equals_the_zero_state_in_values_and_gradients():
+    """State None (a sequence's first step: the gates convolve x with the x-part of the kernel
+    only) against the explicit zero state through the full [x, h] convolution: outputs, new
+    state, and the gradients of the parameters (the hidden half of the kernel gets zero from
+    both) and of x."""
+    params = layers.init_conv_lstm(jax.random.key(1), 3, 4)
+    params["gates"]["bias"] = rand(16)
+    params["norm"] = {"scale": rand(4), "bias": rand(4)}
+    x, weights = rand(2, 8, 8, 3), rand(3, 2, 8, 8, 4)
+    zeros = layers.conv_lstm_zero_state(2, 8, 8, 4)
+
+    def total(params, x, state):
+        out, (c, h) = layers.conv_lstm(params, x, state, 1e-5)
+        return jnp.sum(jnp.stack([out, c, h]) * weights)
+
+    got = jax.value_and_grad(total, argnums=(0, 1))(params, x, None)
+    want = jax.value_and_grad(total, argnums=(0, 1))(params, x, zeros)
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-6)
+    np.testing.assert_array_equal(got[1][0]["gates"]["kernel"][:, :, 3:], 0.0)
+    for g, w in zip(jax.tree.leaves(got[1]), jax.tree.leaves(want[1]), strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
+
+
 def _plain_gate_activations(gates, forget_bias):
     i, j, f, o = jnp.split(gates, 4, axis=-1)
     return jnp.concatenate(

@@ -108,6 +108,33 @@ def test_scanned_rollout_equals_python_loop_outputs_and_gradients(short_setup):
         assert float(jnp.max(jnp.abs(g - w))) <= 1e-5 * max(1.0, scale) + 1e-7, path
 
 
+def test_peeled_first_step_equals_the_scan_over_every_step(short_setup):
+    """`model.peel_first_step` (step 0 from the None state, outside the scan) against the
+    existing path, the scan over every step from `predictor.zero_state` (itself checked
+    against the Python loop above): predictions, loss and gradients, and the first step's aux
+    against one predictor step from the zero state."""
+    config, params, batch = short_setup
+    peeled = C.replace(config, model={"peel_first_step": True})
+    predictions, aux = model.jit_rollout(params, peeled, batch, context_frames=1, return_aux=True)
+    np.testing.assert_allclose(
+        predictions, model.jit_rollout(params, config, batch, context_frames=1), atol=1e-5
+    )
+    state = predictor.zero_state(config, batch["vision"].shape[0])
+    _, _, want_aux = jit_step(
+        params, config, state, batch["vision"][:, 0], batch["tactile"][:, 0], batch["action"][:, 1]
+    )
+    for name, want in want_aux.items():
+        np.testing.assert_allclose(aux[name][:, 0], want, atol=1e-5, err_msg=name)
+    value, grads = model.loss_and_grad(params, peeled, batch, context_frames=1)
+    want_value, want_grads = model.loss_and_grad(params, config, batch, context_frames=1)
+    np.testing.assert_allclose(value, want_value, rtol=1e-6)
+    flat_want = dict(jax.tree.leaves_with_path(want_grads))
+    for path, g in jax.tree.leaves_with_path(grads):
+        w = flat_want[path]
+        scale = float(jnp.max(jnp.abs(w))) + 1e-12
+        assert float(jnp.max(jnp.abs(g - w))) <= 1e-5 * max(1.0, scale) + 1e-7, path
+
+
 def test_rollout_backward_recomputes_no_convolution_unless_remat(short_setup, monkeypatch):
     """The checkpointed scan body keeps its convolution outputs for the backward pass: its
     gradient program holds as many convolutions as that of the plain body (the gradients

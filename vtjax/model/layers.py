@@ -250,16 +250,22 @@ def conv_lstm(
 ):
     """One ConvLSTM step (Finn et al.'s `basic_conv_lstm_cell`).
 
-    x `[B, H, W, I]`, state (c, h) `[B, H, W, C]`. Gates i, j, f, o from a 5x5 SAME conv of
-    concat([x, h]) (computed in `dtype` by `algorithm`, see `conv`);
-    c' = c sigmoid(f + 1) + sigmoid(i) tanh(j), h' = tanh(c') sigmoid(o). Returns
-    (LayerNorm(h'), (c', h')): the recurrent h stays un-normalised; the state is float32.
+    x `[B, H, W, I]`, state (c, h) `[B, H, W, C]`, or None for the zero state a sequence starts
+    from. Gates i, j, f, o from a 5x5 SAME conv of concat([x, h]) (computed in `dtype` by
+    `algorithm`, see `conv`); c' = c sigmoid(f + 1) + sigmoid(i) tanh(j), h' = tanh(c')
+    sigmoid(o). Returns (LayerNorm(h'), (c', h')): the recurrent h stays un-normalised; the
+    state is float32. With state None (c = h = 0) the gates convolve x alone with the x-part of
+    the kernel, `kernel[:, :, :I]`: the same sums without the zero half (docs/speed.md).
     """
-    c, h = state
-    xh = jnp.concatenate([x.astype(dtype), h.astype(dtype)], -1)
-    gates = conv(params["gates"], xh, 1, dtype, algorithm)
+    if state is None:
+        gate_params = {**params["gates"], "kernel": params["gates"]["kernel"][:, :, : x.shape[-1]]}
+        gates = conv(gate_params, x.astype(dtype), 1, dtype, algorithm)
+    else:
+        c, h = state
+        xh = jnp.concatenate([x.astype(dtype), h.astype(dtype)], -1)
+        gates = conv(params["gates"], xh, 1, dtype, algorithm)
     i, j, f, o = jnp.split(gate_activations(gates, forget_bias), 4, axis=-1)
-    c_new = c * f + i * j
+    c_new = i * j if state is None else c * f + i * j
     h_new = jnp.tanh(c_new) * o
     return layer_norm(params["norm"], h_new, epsilon), (c_new, h_new)
 

@@ -5,7 +5,9 @@ t = 0..T-2 with every ConvLSTM state in the carry. The input frame at step t is 
 t < `context_frames` and the model's own previous prediction afterwards. With Finn et al.'s
 scheduled sampling, after the context a given number of randomly chosen samples of the batch
 (a fresh subset at every step) still get the ground-truth frame; that number is a traced
-argument, so changing it never recompiles.
+argument, so changing it never recompiles. With `model.peel_first_step`, step 0, where every
+ConvLSTM state is zero, runs before the scan with the state None (`predictor.step`), which
+skips the zero hidden half of its gate convolutions, and the scan runs steps 1..T-2.
 
 The scan body is rematerialised (`checkpointed`): the backward pass keeps only each step's
 inputs and convolution outputs and recomputes the elementwise work between them, because on
@@ -121,8 +123,16 @@ def rollout(
         return (state, prediction), (prediction, aux if return_aux else None)
 
     body = checkpointed(body, model.remat)
-    init = (predictor.zero_state(config, b), jnp.zeros_like(frames[:, 0]))
-    _, (predictions, aux) = lax.scan(body, init, xs, unroll=steps if model.unroll else 1)
+    previous = jnp.zeros_like(frames[:, 0])
+    carry = (predictor.zero_state(config, b), previous)
+    if model.peel_first_step:  # step 0 from the zero state without its zero half (docs/speed.md)
+        carry, first = body((None, previous), jax.tree.map(lambda x: x[0], xs))
+        xs = jax.tree.map(lambda x: x[1:], xs)
+    scanned = steps - model.peel_first_step
+    _, outputs = lax.scan(body, carry, xs, unroll=max(1, scanned) if model.unroll else 1)
+    if model.peel_first_step:
+        outputs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, outputs)
+    predictions, aux = outputs
     predictions = time_major(predictions)
     if return_aux:
         return predictions, jax.tree.map(time_major, aux)

@@ -116,13 +116,19 @@ def _zero_stage_states(stages, batch, size, in_channels, width, skips=None) -> d
 
 
 def _run_stages(params, stages, x, states, epsilon, dtype, algorithm, skips=None):
-    """Applies a stage list (convolutions in `dtype`, the ConvLSTM gates by `algorithm`).
+    """Applies a stage list (convolutions in `dtype`, the ConvLSTM gates by `algorithm`);
+    `states` None is the zero state of every ConvLSTM (`layers.conv_lstm`).
     Returns (output, new LSTM states, outputs of the conv stages)."""
     new_states, conv_outputs = {}, {}
     for kind, name, _, _, normed in stages:
         if kind == "lstm":
             x, new_states[name] = layers.conv_lstm(
-                params[name], x, states[name], epsilon, dtype=dtype, algorithm=algorithm
+                params[name],
+                x,
+                None if states is None else states[name],
+                epsilon,
+                dtype=dtype,
+                algorithm=algorithm,
             )
             continue
         if kind == "skip":
@@ -293,7 +299,9 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
 
     frame `[B, H, W, 3]` (x_t), condition_frame `[B, H, W, 3]` or None (with
     `model.condition_next` `[B, H, W, 6]`: the condition frames t and t + 1 on channels),
-    action `[B, A]` or None.
+    action `[B, A]` or None. `state` is `zero_state`'s structure, or None for the zero state
+    of a sequence's first step: the ConvLSTM gates then skip the convolution of the zero
+    hidden half (`layers.conv_lstm`), the same values.
     Returns (prediction x_{t+1} `[B, H, W, 3]`, new state, aux) with aux = {"masks":
     `[B, H, W, N+1]` (`[B, H, W, N+2]` with `model.generated_image`, the last weighting the
     generated image), "kernels": `[B, k, k, N]`, "latent": f_c `[B, H/8, W/8, 64w]`}, and with
@@ -305,11 +313,15 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
     dtype = jnp.dtype(model.compute_dtype)
     algorithm = model.conv_algorithm
     new_state = {}
+
+    def stage_state(name):
+        return None if state is None else state[name]
+
     target_latent, new_state["target_encoder"], skips = _run_stages(
         params["target_encoder"],
         TARGET_ENCODER,
         frame,
-        state["target_encoder"],
+        stage_state("target_encoder"),
         eps,
         dtype,
         algorithm,
@@ -320,7 +332,7 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
             params["condition_encoder"],
             CONDITION_ENCODER,
             condition_frame,
-            state["condition_encoder"],
+            stage_state("condition_encoder"),
             eps,
             dtype,
             algorithm,
@@ -337,7 +349,13 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
         )
     elif model.fusion == "convlstm_cbam":
         fused, new_state["fusion"], _ = _run_stages(
-            params["fusion"], _fusion_stages(model), fused, state["fusion"], eps, dtype, algorithm
+            params["fusion"],
+            _fusion_stages(model),
+            fused,
+            stage_state("fusion"),
+            eps,
+            dtype,
+            algorithm,
         )
         fused, attention = layers.cbam(params["fusion"]["cbam"], fused, dtype, return_gates=True)
     if model.use_action:
@@ -355,7 +373,7 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
         params["mask_decoder"],
         MASK_DECODER,
         latent,
-        state["mask_decoder"],
+        stage_state("mask_decoder"),
         eps,
         dtype,
         algorithm,
