@@ -3,6 +3,7 @@ plain scan over every step: FLOPs saved, train step time and cold compile time.
 
     python benchmarks/first_step.py [--cases quickstart,64,256] [--repeats 10]
         [--compile-rounds 2] [--timed-cases quickstart,64] [--json FILE]
+    python benchmarks/first_step.py --gates [--cases quickstart,64,256] [--repeats 20]
 
 At t = 0 every ConvLSTM state is zero, so half the input of each gate convolution (the [x, h]
 concatenation) is zeros. `model.peel_first_step` runs step 0 outside the `lax.scan` with the
@@ -22,6 +23,12 @@ Timing (the `--timed-cases`): the train step (`vtjax.run.train_step.make_train_s
 in-memory caches cleared), alternately, `--compile-rounds` times each; then both steps run
 interleaved, one call each per round after a warm-up, medians. The ratios (peeled / plain)
 are what compares on a shared machine; the load average before and after is printed.
+
+With `--gates`, what the peel saves in seconds, measured where it happens and nowhere else:
+each ConvLSTM's t = 0 gate convolution with its input and both gradients (`layers.conv`, the
+custom VJP the step runs), on [x, 0] with the whole kernel against x with its x-part, as one
+jitted function each, interleaved, medians; the sum of the differences over the ConvLSTMs is
+the seconds one train step saves (short calls, so far less noisy than whole steps).
 """
 
 from __future__ import annotations
@@ -39,6 +46,8 @@ import sys  # noqa: E402
 import time  # noqa: E402
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -46,9 +55,10 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from vs_torch import case_config, convolution_calls, initial_state, interleaved, make_batch  # noqa: E402
 
+from vtjax import compiler  # noqa: E402
 from vtjax import config as config_lib  # noqa: E402
 from vtjax import model as model_lib  # noqa: E402
-from vtjax.model import predictor  # noqa: E402
+from vtjax.model import layers, predictor  # noqa: E402
 from vtjax.run import train_step  # noqa: E402
 
 VARIANTS = {"plain": False, "peeled": True}
@@ -57,18 +67,62 @@ VARIANTS = {"plain": False, "peeled": True}
 def saved_flop(config, params) -> float:
     """FLOPs one train step saves: 3 x 2 B H W k^2 C (4C) per ConvLSTM (forward, input and
     weight gradient of the hidden half at t = 0), read from the states and gate kernels."""
-    state = predictor.zero_state(config, config.train.batch_size)
     total = 0.0
+    for _, (b, h, w, channels), (k, *_) in gate_convolutions(config, params):
+        total += 3 * 2 * b * h * w * k * k * channels * 4 * channels
+    return total
+
+
+def gate_convolutions(config, params) -> list[tuple[str, tuple, tuple]]:
+    """Each ConvLSTM's (path, state shape `[B, H, W, C]`, gate kernel shape `[k, k, I + C, 4C]`),
+    read from `predictor.zero_state` and the parameters."""
+    state = predictor.zero_state(config, config.train.batch_size)
+    rows = []
     for path, (c, _) in jax.tree_util.tree_flatten_with_path(
         state, is_leaf=lambda x: isinstance(x, tuple)
     )[0]:
+        keys = tuple(key.key for key in path)
         module = params
-        for key in path:
-            module = module[key.key]
-        k = module["gates"]["kernel"].shape[0]
-        b, h, w, channels = c.shape
-        total += 3 * 2 * b * h * w * k * k * channels * 4 * channels
-    return total
+        for key in keys:
+            module = module[key]
+        rows.append(("/".join(keys), c.shape, module["gates"]["kernel"].shape))
+    return rows
+
+
+def gate_seconds(case: str, repeats: int) -> dict:
+    """Median seconds of each t = 0 gate convolution (value, input and weight gradient), whole
+    kernel on [x, 0] against the x-part on x, and their summed difference."""
+    config = case_config(case)
+    params = model_lib.init_params(config, jax.random.key(0))
+    rng = np.random.default_rng(0)
+    fns, rows = {}, {}
+    for name, shape, kernel_shape in gate_convolutions(config, params):
+        b, h, w, channels = shape
+        inputs = kernel_shape[2] - channels
+        x = jnp.asarray(rng.standard_normal((b, h, w, inputs)), jnp.float32)
+        kernel = jnp.asarray(rng.standard_normal(kernel_shape), jnp.float32) * 0.05
+        g = jnp.asarray(rng.standard_normal((b, h, w, 4 * channels)), jnp.float32)
+        zeros = jnp.zeros((b, h, w, channels), jnp.float32)
+
+        def value_and_vjp(x, kernel, g):
+            y, vjp = jax.vjp(lambda x, k: layers.conv({"kernel": k}, x), x, kernel)
+            return y, *vjp(g)
+
+        # The zero h is an argument, so that XLA cannot fold it as a constant.
+        whole = compiler.jit(lambda x, h, k, g: value_and_vjp(jnp.concatenate([x, h], -1), k, g))
+        part = compiler.jit(lambda x, h, k, g, n=inputs: value_and_vjp(x, k[:, :, :n], g))
+        args = (x, zeros, kernel, g)
+        for variant, fn in (("whole", whole), ("part", part)):
+            compiled = fn.lower(*args).compile()
+            fns[f"{name} {variant}"] = lambda c=compiled, a=args: jax.block_until_ready(c(*a))
+        rows[name] = {"state": list(shape), "kernel": list(kernel_shape)}
+    times = interleaved(fns, repeats, {})
+    saved = 0.0
+    for name, row in rows.items():
+        row["whole_s"] = statistics.median(times[f"{name} whole"])
+        row["part_s"] = statistics.median(times[f"{name} part"])
+        saved += row["whole_s"] - row["part_s"]
+    return {"gates": rows, "saved_s_per_step": saved}
 
 
 def traced_step(config, params, batch, peel: bool):
@@ -167,9 +221,24 @@ def main(argv=None) -> int:
     parser.add_argument("--timed-cases", default="quickstart,64")
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--compile-rounds", type=int, default=2)
+    parser.add_argument("--gates", action="store_true", help="time the gate convolutions only")
     parser.add_argument("--json", type=pathlib.Path)
     args = parser.parse_args(argv)
-    results = {"load_average_before": os.getloadavg(), "flop": {}, "timed": {}}
+    results = {"load_average_before": os.getloadavg(), "flop": {}, "timed": {}, "gates": {}}
+    if args.gates:
+        for case in filter(None, args.cases.split(",")):
+            row = results["gates"][case] = gate_seconds(case, args.repeats)
+            for name, gate in row["gates"].items():
+                print(
+                    f"{case} {name} {gate['state']}: whole {gate['whole_s'] * 1e3:.2f} ms, "
+                    f"x-part {gate['part_s'] * 1e3:.2f} ms",
+                    flush=True,
+                )
+            print(f"{case}: saved {row['saved_s_per_step'] * 1e3:.1f} ms/step", flush=True)
+        results["load_average_after"] = os.getloadavg()
+        if args.json:
+            args.json.write_text(json.dumps(results, indent=1))
+        return 0
     for case in filter(None, args.cases.split(",")):
         row = results["flop"][case] = flop_case(case)
         print(
