@@ -231,7 +231,8 @@ def test_conv_lstm_from_the_none_state_equals_the_zero_state_in_values_and_gradi
     np.testing.assert_allclose(got[0], want[0], rtol=1e-6)
     np.testing.assert_array_equal(got[1][0]["gates"]["kernel"][:, :, 3:], 0.0)
     for g, w in zip(jax.tree.leaves(got[1]), jax.tree.leaves(want[1]), strict=True):
-        np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
+        # Float32 sums in another order: to 1e-5 of the leaf's largest entry.
+        np.testing.assert_allclose(g, w, atol=1e-5 * float(jnp.max(jnp.abs(w))))
 
 
 def _plain_gate_activations(gates, forget_bias):
