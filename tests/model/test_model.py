@@ -108,6 +108,17 @@ def test_scanned_rollout_equals_python_loop_outputs_and_gradients(short_setup):
         assert float(jnp.max(jnp.abs(g - w))) <= 1e-5 * max(1.0, scale) + 1e-7, path
 
 
+@functools.partial(jax.jit, static_argnums=1)
+def rollout_mse_and_grad(params, config, batch):
+    """(MSE of the rollout with context 1, (predictions, aux)), d MSE / d params: one program."""
+
+    def mse(p):
+        predictions, aux = model.rollout(p, config, batch, context_frames=1, return_aux=True)
+        return jnp.mean(jnp.square(predictions - batch["vision"][:, 1:])), (predictions, aux)
+
+    return jax.value_and_grad(mse, has_aux=True)(params)
+
+
 def test_peeled_first_step_equals_the_scan_over_every_step(short_setup):
     """`model.peel_first_step` (step 0 from the None state, outside the scan) against the
     existing path, the scan over every step from `predictor.zero_state` (itself checked
@@ -115,7 +126,7 @@ def test_peeled_first_step_equals_the_scan_over_every_step(short_setup):
     against one predictor step from the zero state."""
     config, params, batch = short_setup
     peeled = C.replace(config, model={"peel_first_step": True})
-    predictions, aux = model.jit_rollout(params, peeled, batch, context_frames=1, return_aux=True)
+    (value, (predictions, aux)), grads = rollout_mse_and_grad(params, peeled, batch)
     np.testing.assert_allclose(
         predictions, model.jit_rollout(params, config, batch, context_frames=1), atol=1e-5
     )
@@ -125,7 +136,6 @@ def test_peeled_first_step_equals_the_scan_over_every_step(short_setup):
     )
     for name, want in want_aux.items():
         np.testing.assert_allclose(aux[name][:, 0], want, atol=1e-5, err_msg=name)
-    value, grads = model.loss_and_grad(params, peeled, batch, context_frames=1)
     want_value, want_grads = model.loss_and_grad(params, config, batch, context_frames=1)
     np.testing.assert_allclose(value, want_value, rtol=1e-6)
     flat_want = dict(jax.tree.leaves_with_path(want_grads))
