@@ -152,6 +152,38 @@ def test_a_half_mask_splits_the_designated_pixel_in_two():
     assert float(costs.expected_distance(jnp.asarray(moved[0]), jnp.array([4.0, 6.0]))) == 1.5
 
 
+def test_the_path_cost_weights_the_last_step_and_charges_its_motion():
+    # Built by hand: the designated pixel starts at (4, 2), moves one column right, then half
+    # of it one column further (a half mask). Goal (4, 6): distances 3, then 0.5 * 3 + 0.5 * 2;
+    # expected columns 2, 3, 3.5, so the last step moves it 0.5 pixels.
+    start = np.zeros((8, 8), np.float32)
+    start[4, 2] = 1.0
+    kernel = one_hot_kernel(3, 0, -1)
+    whole = np.zeros((1, 8, 8, 2), np.float32)
+    whole[..., 1] = 1.0
+    half = np.full((1, 8, 8, 2), 0.5, np.float32)
+    first = costs.propagate_pixel(jnp.asarray(start)[None], kernel, whole)
+    second = costs.propagate_pixel(first, kernel, half)
+    probs = jnp.concatenate([first, second])  # [H = 2, 8, 8]
+    goal = jnp.array([4.0, 6.0])
+    distance = costs.expected_distance(probs, goal)
+    position = costs.expected_position(jnp.concatenate([jnp.asarray(start)[None], probs]))
+    np.testing.assert_allclose(distance, [3.0, 2.5], atol=1e-6)
+    np.testing.assert_allclose(position, [[4.0, 2.0], [4.0, 3.0], [4.0, 3.5]], atol=1e-6)
+    # final_weight 3: (3 + 3 * 2.5) / 4; stop_weight 2: plus 2 * 0.5. The defaults: the mean.
+    assert float(costs.path_cost(distance, position, 3.0, 2.0)) == pytest.approx(3.625)
+    assert float(costs.path_cost(distance, position, 1.0, 0.0)) == pytest.approx(2.75)
+    # The true-world planner's numpy path, [K = 2] candidates: the second one stands still.
+    still = np.array([[4.0, 2.0]] * 3)
+    numpy_cost = costs.path_cost(
+        np.array([[3.0, 2.5], [4.0, 4.0]]),
+        np.stack([np.asarray(position, np.float64), still]),
+        3.0,
+        2.0,
+    )
+    np.testing.assert_allclose(numpy_cost, [3.625, 4.0])
+
+
 def test_the_pixel_distribution_is_bilinear_around_its_position():
     prob = costs.pixel_distribution([2.25, 5.5], 8)
     assert prob[2, 5] == pytest.approx(0.75 * 0.5) and prob[3, 6] == pytest.approx(0.25 * 0.5)
@@ -199,7 +231,9 @@ def test_the_vmapped_score_equals_a_loop_over_candidates(model_run):
     start = costs.pixel_distribution([15.3, 12.8], SIZE)
     goal = np.array([15.0, 20.0], np.float32)
     target = {"prob": start, "goal": goal, "goal_image": np.zeros((SIZE, SIZE, 3), np.float32)}
-    prior = {
+    weights = {
+        "final": np.float32(3.0),
+        "stop": np.float32(2.0),
         "previous": np.zeros(2, np.float32),
         "max_step": np.float32(0.0075),
         "magnitude": np.float32(0.0),
@@ -216,7 +250,7 @@ def test_the_vmapped_score_equals_a_loop_over_candidates(model_run):
         context,
         plans,
         target,
-        prior,
+        weights,
     )
     assert int(best) == int(np.argmin(values))
     # Direct: the best candidate's window built by hand (displacements / the stats' std of 1e-3, the
@@ -239,6 +273,7 @@ def test_the_vmapped_score_equals_a_loop_over_candidates(model_run):
             )
         prob, distances = start.astype(np.float64), []
         rows, cols = np.meshgrid(np.arange(SIZE), np.arange(SIZE), indexing="ij")
+        positions = [np.array([15.3, 12.8])]
         for t in range(c - 1, c - 1 + H):
             kernels, masks = np.asarray(aux["kernels"][0, t]), np.asarray(aux["masks"][0, t])
             k = kernels.shape[0]
@@ -253,7 +288,11 @@ def test_the_vmapped_score_equals_a_loop_over_candidates(model_run):
                 moved = moved + masks[..., n + 1] * sum(taps)
             prob = moved
             distances.append((prob * np.hypot(rows - goal[0], cols - goal[1])).sum() / prob.sum())
-        assert float(values[i]) == pytest.approx(np.mean(distances), rel=1e-4)
+            positions.append(np.array([(prob * rows).sum(), (prob * cols).sum()]) / prob.sum())
+        # The path cost: the last distance weighted 3, plus 2 x the last step's motion.
+        weighted = (sum(distances[:-1]) + 3.0 * distances[-1]) / (H - 1 + 3.0)
+        stop = 2.0 * np.hypot(*(positions[-1] - positions[-2]))
+        assert float(values[i]) == pytest.approx(weighted + stop, rel=1e-4)
         np.testing.assert_allclose(predictions, frames[0, c - 1 :], atol=1e-5)
         np.testing.assert_allclose(probs[-1], prob, atol=1e-5)
 
@@ -298,6 +337,10 @@ def test_the_benchmark_cli_writes_its_report_and_compiles_once(model_run, tmp_pa
         "2",
         "--elites",
         "2",
+        "--final-weight",
+        "2",
+        "--stop-weight",
+        "0.5",
         "--gifs",
         "1",
         "--no-progress",
@@ -315,6 +358,8 @@ def test_the_benchmark_cli_writes_its_report_and_compiles_once(model_run, tmp_pa
     assert row["episodes"] == 2
     assert row["goal_distance_mm"]["low"] <= row["goal_distance_mm"]["mean"]
     assert set(row["success_rate"]) == {"mean", "low", "high"}
+    settings = json.loads((out / "run.json").read_text())["settings"]
+    assert (settings["final_weight"], settings["stop_weight"]) == (2.0, 0.5)
     episodes = json.loads((out / "episodes.json").read_text())
     final = [e["distance_mm"][-1] for e in episodes[name]]
     assert row["goal_distance_mm"]["mean"] == pytest.approx(np.mean(final))
@@ -340,6 +385,7 @@ def test_bad_input_is_one_error_line_and_exit_2(model_run, tmp_path, capsys):
         "no such folder": ["--workdir", str(tmp_path / "missing")],
         "model.use_action is false": ["--workdir", str(no_action)],
         "outside the workspace": ["--planners", "random", "--goal-mm", "500"],
+        "must not be negative": ["--planners", "random", "--stop-weight", "-1"],
     }
     for expected, args in cases.items():
         code = main(["eval", "--episodes", "1", "--out", str(tmp_path / "out"), *args])

@@ -3,6 +3,7 @@
     python -m vtjax.control eval --workdir RUN [--workdir RUN2 ...] --episodes N --out DIR
         [--planners random,scripted,cem_true_world,cem] [--steps 20] [--seed 0]
         [--horizon 10] [--candidates 200] [--iterations 3] [--elites 20]
+        [--final-weight 1] [--stop-weight 0]
         [--cost pixel|image] [--tracker model|true] [--tolerance-mm 10]
         [--goal-mm D | --goal-range-mm LO,HI] [--gifs 2]
         [--objects roll_out --size 32]   (the world, without a --workdir)
@@ -50,6 +51,20 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--candidates", type=int, default=200)
     p.add_argument("--iterations", type=int, default=3)
     p.add_argument("--elites", type=int, default=20)
+    p.add_argument(
+        "--final-weight",
+        type=float,
+        default=1.0,
+        help="weight of the last step's goal distance in the pixel cost, per unit of each other "
+        "step's (1: the horizon average)",
+    )
+    p.add_argument(
+        "--stop-weight",
+        type=float,
+        default=0.0,
+        help="pixel-cost weight per pixel of the designated point's motion over the last "
+        "predicted step (0: none)",
+    )
     p.add_argument("--cost", choices=foresight.COSTS, default="pixel")
     p.add_argument("--tracker", choices=planners_lib.TRACKERS, default="model")
     p.add_argument("--tolerance-mm", type=float, default=10.0)
@@ -124,7 +139,17 @@ def build(args) -> tuple[dict, benchmark.Task, dict]:
     task = benchmark.Task(
         objects, size, framing, args.steps, (lo, hi), args.goal_mm, args.tolerance_mm, args.seed
     )
-    settings = cem.Settings(args.horizon, args.candidates, args.iterations, args.elites)
+    try:
+        settings = cem.Settings(
+            args.horizon,
+            args.candidates,
+            args.iterations,
+            args.elites,
+            final_weight=args.final_weight,
+            stop_weight=args.stop_weight,
+        )
+    except ValueError as err:  # names the field; the flag is its name with dashes
+        raise UsageError(f"planner settings: {err}") from None
     planners = {}
     if "random" in names:
         planners["random"] = planners_lib.Random(args.seed)

@@ -18,7 +18,9 @@ import numpy as np
 
 @dataclasses.dataclass(frozen=True)
 class Settings:
-    """CEM's sizes and its prior (`costs.prior_cost`; the weights are per unit of the cost)."""
+    """CEM's sizes, the shape of the designated-pixel cost over the horizon
+    (`costs.path_cost`) and the prior (`costs.prior_cost`; its weights are per unit of the
+    cost). The defaults of `final_weight` and `stop_weight` give the plain horizon average."""
 
     horizon: int = 10
     candidates: int = 200
@@ -28,12 +30,18 @@ class Settings:
     min_std: float = 0.05  # of max_step
     magnitude: float = 0.01
     smoothness: float = 0.05
+    final_weight: float = 1.0  # the last step's distance, per unit of each other step's
+    stop_weight: float = 0.0  # per pixel of motion over the last predicted step
 
     def __post_init__(self):
         if not 1 <= self.elites <= self.candidates:
-            raise ValueError(f"elites {self.elites}: need 1 <= elites <= candidates")
+            raise ValueError(f"elites {self.elites}: need 1 <= elites <= candidates (--elites)")
         if self.horizon < 1 or self.iterations < 1:
             raise ValueError("horizon and iterations must be at least 1")
+        if self.final_weight < 0 or self.stop_weight < 0:
+            raise ValueError(
+                "final_weight and stop_weight (--final-weight, --stop-weight) must not be negative"
+            )
 
 
 @dataclasses.dataclass(frozen=True)

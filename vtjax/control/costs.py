@@ -48,10 +48,30 @@ def expected_distance(prob: jax.Array, goal: jax.Array) -> jax.Array:
     return (prob * distance).sum(axis=(-2, -1)) / mass
 
 
-def pixel_cost(probs: jax.Array, goal: jax.Array) -> jax.Array:
-    """Designated-pixel cost of a plan: the expected distance to the goal averaged over the
-    predicted steps, `[H, S, S]` -> scalar."""
-    return expected_distance(probs, goal).mean()
+def expected_position(prob: jax.Array) -> jax.Array:
+    """Expected (row, col) of the designated pixel `[..., H, W]` -> `[..., 2]`, under the
+    distribution renormalised to the mass still in the image."""
+    h, w = prob.shape[-2:]
+    mass = jnp.maximum(prob.sum(axis=(-2, -1)), 1e-12)
+    rows = (prob.sum(axis=-1) * jnp.arange(h)).sum(axis=-1) / mass
+    cols = (prob.sum(axis=-2) * jnp.arange(w)).sum(axis=-1) / mass
+    return jnp.stack([rows, cols], axis=-1)
+
+
+def path_cost(distance, position, final_weight, stop_weight):
+    """Cost of a plan from the designated point's predicted path, shared by every planner:
+    the weighted mean of its distances to the goal after each predicted step `[..., H]`
+    (pixels), the last step weighted `final_weight` times each other step (1: the plain
+    average; large: the distance at the horizon's end), plus `stop_weight` times its motion
+    over the last predicted step, |position[-1] - position[-2]| of the positions `[..., H + 1,
+    2]` (pixels, the start first): a point still moving when the horizon ends will end
+    elsewhere (a released ball rolls on). numpy or jax -> `[...]`."""
+    xp = jnp if isinstance(distance, jax.Array) else np
+    h = distance.shape[-1]
+    weights = xp.concatenate([xp.ones(h - 1), xp.full(1, final_weight)])
+    mean = (distance * weights).sum(-1) / weights.sum()
+    last = position[..., -1, :] - position[..., -2, :]
+    return mean + stop_weight * xp.sqrt((last**2).sum(-1))
 
 
 def goal_image_cost(predictions: jax.Array, goal_image: jax.Array) -> jax.Array:

@@ -143,15 +143,16 @@ def score(
     context: dict,
     plans: jax.Array,
     target: dict,
-    prior: dict,
+    weights: dict,
 ):
     """Scores K candidate plans `[K, H, 2]` in one `jax.vmap` of `plan_rollout`.
 
     target: "prob" `[S, S]` (the designated pixel's distribution now), "goal" `[2]` (goal
-    pixel), "goal_image" `[S, S, 3]` in [0, 1]. prior: "previous" `[2]`, "max_step",
-    "magnitude", "smoothness" (`costs.prior_cost`). Returns costs `[K]` (the `cost` term plus the
-    prior) and the best candidate's index, predicted frames `[H, S, S, 3]` and designated-pixel
-    distributions `[H, S, S]`."""
+    pixel), "goal_image" `[S, S, 3]` in [0, 1]. weights: "final", "stop" (the pixel cost's,
+    `costs.path_cost`), "previous" `[2]`, "max_step", "magnitude", "smoothness" (the prior's,
+    `costs.prior_cost`). Returns costs `[K]` (the `cost` term plus the prior) and the best
+    candidate's index, predicted frames `[H, S, S, 3]` and designated-pixel distributions
+    `[H, S, S]`."""
 
     def one(plan):
         predictions, kernels, masks = plan_rollout(params, config, form, mean, std, context, plan)
@@ -162,14 +163,24 @@ def score(
 
         _, probs = jax.lax.scan(carry, target["prob"], (kernels, masks))
         if cost == "pixel":
-            value = costs.pixel_cost(probs, target["goal"])
+            path = jnp.concatenate([target["prob"][None], probs])
+            value = costs.path_cost(
+                costs.expected_distance(probs, target["goal"]),
+                costs.expected_position(path),
+                weights["final"],
+                weights["stop"],
+            )
         else:
             value = costs.goal_image_cost(predictions, target["goal_image"])
         return value, predictions, probs
 
     values, predictions, probs = jax.vmap(one)(plans)
     values = values + costs.prior_cost(
-        plans, prior["previous"], prior["max_step"], prior["magnitude"], prior["smoothness"]
+        plans,
+        weights["previous"],
+        weights["max_step"],
+        weights["magnitude"],
+        weights["smoothness"],
     )
     best = jnp.argmin(values)
     return values, best, predictions[best], probs[best]

@@ -70,8 +70,8 @@ class Scripted:
 class TrueWorldCEM:
     """CEM with the true world as its model (an upper bound): each candidate is simulated by
     the world's physics with the episode's own dynamics draws (`PushWorld.predict_centres`) and
-    scored by the designated point's pixel distance to the goal, averaged over the horizon,
-    plus the prior. Not jitted: the physics is numpy."""
+    scored by the designated point's pixel path (`costs.path_cost`: its distances to the goal
+    over the horizon and its motion at the end) plus the prior. Not jitted: the physics is numpy."""
 
     def __init__(self, settings: cem.Settings, seed: int = 0):
         self.settings, self.seed = settings, seed
@@ -87,10 +87,12 @@ class TrueWorldCEM:
 
         def score(plans):
             centres = world.predict_centres(plans)  # [K, H, 3]
-            rows, cols = world.pixel(centres)
-            distance = np.hypot(rows - self.goal.pixel[0], cols - self.goal.pixel[1]).mean(-1)
+            now = np.broadcast_to(world.object_centre(), (len(plans), 1, 3))
+            position = np.moveaxis(world.pixel(np.concatenate([now, centres], axis=1)), 0, -1)
+            distance = np.hypot(*np.moveaxis(position[:, 1:] - self.goal.pixel, -1, 0))
+            path = costs.path_cost(distance, position, s.final_weight, s.stop_weight)
             prior = costs.prior_cost(plans, self.previous, self.limit, s.magnitude, s.smoothness)
-            values = distance + prior
+            values = path + prior
             return values, int(np.argmin(values)), None
 
         result = cem.optimise(score, self.mean, s, self.limit, self.rng)
@@ -151,7 +153,9 @@ class ModelCEM:
         model, s = self.model, self.settings
         context = foresight.as_context(self.history)
         target = {**self.target, "prob": self.prob}
-        prior = {
+        weights = {
+            "final": np.float32(s.final_weight),
+            "stop": np.float32(s.stop_weight),
             "previous": np.asarray(self.previous, np.float32),
             "max_step": np.float32(self.limit),
             "magnitude": np.float32(s.magnitude),
@@ -170,7 +174,7 @@ class ModelCEM:
                 context,
                 plans.astype(np.float32),
                 target,
-                prior,
+                weights,
             )
             return np.asarray(values), int(best), (predictions, probs)
 
