@@ -3,7 +3,7 @@
     python -m vtjax.control eval --workdir RUN [--workdir RUN2 ...] --episodes N --out DIR
         [--planners random,scripted,cem_true_world,cem] [--steps 20] [--seed 0]
         [--horizon 10] [--candidates 200] [--iterations 3] [--elites 20]
-        [--final-weight 1] [--stop-weight 0]
+        [--final-weight 1] [--stop-weight 0] [--magnitude 0.01] [--smoothness 0.05]
         [--cost pixel|image] [--tracker model|true] [--tolerance-mm 10]
         [--goal-mm D | --goal-range-mm LO,HI] [--gifs 2]
         [--objects roll_out --size 32]   (the world, without a --workdir)
@@ -54,16 +54,28 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument(
         "--final-weight",
         type=float,
-        default=1.0,
+        default=cem.Settings.final_weight,
         help="weight of the last step's goal distance in the pixel cost, per unit of each other "
         "step's (1: the horizon average)",
     )
     p.add_argument(
         "--stop-weight",
         type=float,
-        default=0.0,
+        default=cem.Settings.stop_weight,
         help="pixel-cost weight per pixel of the designated point's motion over the last "
         "predicted step (0: none)",
+    )
+    p.add_argument(
+        "--magnitude",
+        type=float,
+        default=cem.Settings.magnitude,
+        help="prior weight of the mean squared step (in units of the largest step)",
+    )
+    p.add_argument(
+        "--smoothness",
+        type=float,
+        default=cem.Settings.smoothness,
+        help="prior weight of the mean squared change between steps",
     )
     p.add_argument("--cost", choices=foresight.COSTS, default="pixel")
     p.add_argument("--tracker", choices=planners_lib.TRACKERS, default="model")
@@ -145,6 +157,8 @@ def build(args) -> tuple[dict, benchmark.Task, dict]:
             args.candidates,
             args.iterations,
             args.elites,
+            magnitude=args.magnitude,
+            smoothness=args.smoothness,
             final_weight=args.final_weight,
             stop_weight=args.stop_weight,
         )

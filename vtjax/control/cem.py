@@ -38,9 +38,11 @@ class Settings:
             raise ValueError(f"elites {self.elites}: need 1 <= elites <= candidates (--elites)")
         if self.horizon < 1 or self.iterations < 1:
             raise ValueError("horizon and iterations must be at least 1")
-        if self.final_weight < 0 or self.stop_weight < 0:
+        weights = ("final_weight", "stop_weight", "magnitude", "smoothness")
+        negative = [w for w in weights if getattr(self, w) < 0]
+        if negative:
             raise ValueError(
-                "final_weight and stop_weight (--final-weight, --stop-weight) must not be negative"
+                f"{', '.join(negative)} must not be negative (--{negative[0].replace('_', '-')})"
             )
 
 
