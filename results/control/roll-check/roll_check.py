@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vtjax import rollout
+from vtjax import model as model_lib
 from vtjax.control import costs, foresight
 from vtjax.control import world as world_lib
 
@@ -60,7 +60,7 @@ def main() -> None:
         config, c = model.config, model.context_frames
 
         def aux(params, batch, config=config, c=c):
-            _, found = rollout.rollout(params, config, batch, context_frames=c, return_aux=True)
+            _, found = model_lib.rollout(params, config, batch, context_frames=c, return_aux=True)
             return found["kernels"], found["masks"]
 
         predicts.append(jax.jit(aux))
