@@ -198,6 +198,7 @@ def test_marked_fields_decide_what_resume_may_change_and_what_compiles_alike():
     assert not {"train.learning_rate", "train.seed", "model.width"} & resumable
     new_fields = {"train.region_weight", "train.loss_region", "model.condition_next"}
     new_fields |= {"model.condition_skip", "model.cbam_min_hidden", "model.generated_image"}
+    new_fields |= {"model.contact_head", "train.contact_weight"}
     assert not new_fields & resumable
     base = load(CONFIGS / "quickstart.json")
     # bookkeeping and host-only fields share the compiled code; the others do not
@@ -214,6 +215,8 @@ def test_marked_fields_decide_what_resume_may_change_and_what_compiles_alike():
         "model.condition_skip=true",
         "model.cbam_min_hidden=4",
         "model.generated_image=true",
+        "model.contact_head=true",
+        "train.contact_weight=0.5",
     ):
         assert state.compile_key(load(CONFIGS / "quickstart.json", override)) != state.compile_key(
             base

@@ -90,8 +90,10 @@ class ModelConfig:
     `condition_next` also feeds the condition frame of the predicted step, `condition_skip`
     adds the condition encoder's features to the mask decoder's skips, `cbam_min_hidden` is the
     least hidden width of CBAM's channel MLP, `generated_image` composites a decoded image as
-    one more candidate (Finn et al.'s "from scratch" image); their defaults are the paper's
-    model (docs/model.md, section 8).
+    one more candidate (Finn et al.'s "from scratch" image), `contact_head` adds an auxiliary
+    head on the fused latent that predicts the predicted frame's contact and indentation (a
+    departure from the paper, trained with `train.contact_weight`); their defaults are the
+    paper's model (docs/model.md, section 8).
     `conv_algorithm` is how the stride-1 3x3 and 5x5 convolutions (the ConvLSTM gates) run:
     "direct", "winograd" (F(4x4, r x r) minimal filtering, fewer multiplies, more rounding) or
     "auto" (Winograd where it measured faster; docs/speed.md).
@@ -116,6 +118,7 @@ class ModelConfig:
     condition_next: bool = False
     condition_skip: bool = False
     generated_image: bool = False
+    contact_head: bool = False
     layer_norm_epsilon: float = 1e-5
     unroll: bool = False
     remat: bool = False
@@ -132,6 +135,9 @@ class TrainConfig:
     the run, N on the first N. `region_weight` > 0 weights the loss of the pixels of
     `loss_region` ("moving": the target's moving region; "box": the occlusion box) by
     1 + `region_weight` (docs/model.md, section 8); 0 is the paper's plain MSE.
+    `contact_weight` scales the contact head's loss (`model.contact_head`) added to the MSE:
+    0.01 puts a learnt head's cross-entropy (about 0.05) near the size of the frames' MSE
+    (1e-4 to 1e-3), so that it shapes the shared encoders without outweighing the frames.
     `tensorboard` writes TensorBoard event files beside metrics.jsonl
     (`vtjax.eval.tensorboard`): true, false, or "auto" (when tensorboardX is installed).
     """
@@ -146,6 +152,7 @@ class TrainConfig:
     loss_after_context: bool = False
     region_weight: float = 0.0
     loss_region: str = "moving"
+    contact_weight: float = 0.01
     log_every: int = _marked(10, BOOKKEEPING)
     eval_every: int = _marked(500, BOOKKEEPING)
     eval_batches: int = _marked(8, BOOKKEEPING)
@@ -330,6 +337,7 @@ def validate(config: Config) -> None:
         "train.context_frames",
     )
     _fail(t.region_weight >= 0, f"train.region_weight={t.region_weight}: must be >= 0")
+    _fail(t.contact_weight >= 0, f"train.contact_weight={t.contact_weight}: must be >= 0")
     _fail(
         t.loss_region in LOSS_REGIONS,
         f"train.loss_region={t.loss_region!r}: choose one of {LOSS_REGIONS}",

@@ -78,6 +78,7 @@ KEY_MAP = (
     *stage_rows("mask_decoder", "mask_decoder", predictor.MASK_DECODER),
     ("mask_decoder/logits",            "mask_decoder.masks",               CONV),
     ("mask_decoder/image",             "mask_decoder.image",               CONV),
+    ("contact_head",                   "contact_head",                     LINEAR),
 )
 # fmt: on
 

@@ -325,3 +325,41 @@ def test_window_selection_without_a_contact_column_names_the_field_and_the_fix(t
     assert data.select_starts(recorded.trials[name], SEQ) == data.window_starts(FRAMES, SEQ)
     with pytest.raises(data.DataError, match=r"no 'contact' column.*data\.windows.*Fix:"):
         data.select_starts(recorded.trials[name], SEQ, 1, "before_contact")
+
+
+def state_columns(path: pathlib.Path, names) -> np.ndarray:
+    """state.csv's columns `names` of one trial as read with the csv module, `[T, len(names)]`."""
+    with path.open(newline="") as f:
+        return np.array([[float(row[n]) for n in names] for row in csv.DictReader(f)])
+
+
+def test_contact_state_holds_each_window_frames_contact_and_indentation(ds, splits, stats):
+    it = make(ds, splits["train"], stats, contact_state=True, prefetch=0)
+    batch = next(iter(it))
+    assert batch["contact_state"].shape == (4, SEQ, 2)
+    for b in range(4):
+        name = it.trial_names[batch["trial"][b]]
+        table = state_columns(ds.root / name / "state.csv", ("contact", "indentation_mm"))
+        start = batch["start"][b]
+        np.testing.assert_allclose(batch["contact_state"][b], table[start : start + SEQ], 1e-6)
+    assert "contact_state" not in next(iter(make(ds, splits["train"], stats, prefetch=0)))
+
+
+def test_contact_state_without_the_columns_names_the_file_and_the_fix(tmp_path, ds):
+    root = tmp_path / "recorded"
+    shutil.copytree(ds.root, root)
+    for path in root.glob("trial_*/state.csv"):
+        lines = path.read_text().splitlines()
+        column = lines[0].split(",").index("indentation_mm")
+        kept = [",".join(v for j, v in enumerate(ln.split(",")) if j != column) for ln in lines]
+        path.write_text("\n".join(kept) + "\n")
+    recorded = data.load_dataset(root, image_size=SIZE, min_frames=SEQ)
+    pattern = r"state\.csv has no \['indentation_mm'\] column.*model\.contact_head=false"
+    with pytest.raises(data.DataError, match=pattern) as caught:
+        make(
+            recorded,
+            recorded.names,
+            data.action_stats(recorded, recorded.names),
+            contact_state=True,
+        )
+    assert str(root) in str(caught.value)

@@ -537,3 +537,47 @@ def test_cbam_min_hidden_sets_the_channel_mlp_width(width, min_hidden, hidden):
     channels = round(128 * width)
     assert shapes["fusion/cbam/channel_mlp1/kernel"] == (channels, hidden)
     assert shapes["fusion/cbam/channel_mlp2/kernel"] == (hidden, channels)
+
+
+def test_contact_head_loss_adds_the_weighted_cross_entropy_and_squared_indentation():
+    """`model.contact_head`'s loss against a direct computation: a Python loop over the
+    predictor's steps (context teacher forcing), the head applied by hand to each step's latent
+    f_c (spatial mean and max, then the dense layer, in numpy), and the binary cross-entropy
+    -y log s - (1 - y) log(1 - s) of s = sigmoid(logit) plus the squared indentation error,
+    weighted by train.contact_weight and added to the MSE. The other parameters are the ones
+    the model has without the head."""
+    steps, context, weight = 4, 2, 0.7
+    config = C.replace(
+        tiny(contact_head=True, fusion="concat"),
+        data={"seq_len": steps},
+        train={"contact_weight": weight},
+    )
+    params = model.init_params(config, jax.random.key(3))
+    without = model.init_params(C.replace(config, model={"contact_head": False}), jax.random.key(3))
+    assert jax.tree.structure({**without, "contact_head": params["contact_head"]}) == (
+        jax.tree.structure(params)
+    )
+    for path, value in jax.tree.leaves_with_path(without):
+        np.testing.assert_array_equal(value, functools.reduce(lambda t, k: t[k.key], path, params))
+    rng = np.random.default_rng(5)
+    contact = (rng.random((B, steps)) < 0.5).astype(np.float32)
+    indentation = (rng.random((B, steps)) * 1.5).astype(np.float32)
+    batch = {**make_batch(6, steps=steps), "contact_state": np.stack([contact, indentation], -1)}
+    with jax.disable_jit():
+        value = model.loss(params, config, batch, context_frames=context)
+        state = predictor.zero_state(config, B)
+        previous, total = None, 0.0
+        head = {k: np.asarray(v, np.float64) for k, v in params["contact_head"].items()}
+        for t in range(steps - 1):
+            frame = batch["vision"][:, t] if t < context else previous
+            previous, state, aux = predictor.step(
+                params, config, state, frame, batch["tactile"][:, t], batch["action"][:, t + 1]
+            )
+            mse = float(np.mean(np.square(np.asarray(previous) - batch["vision"][:, t + 1])))
+            latent = np.asarray(aux["latent"], np.float64)
+            pooled = np.concatenate([latent.mean(axis=(1, 2)), latent.max(axis=(1, 2))], -1)
+            logit, guess = (pooled @ head["kernel"] + head["bias"]).T
+            s, y = 1 / (1 + np.exp(-logit)), contact[:, t + 1]
+            bce = -y * np.log(s) - (1 - y) * np.log(1 - s)
+            total += mse + weight * np.mean(bce + np.square(guess - indentation[:, t + 1]))
+    np.testing.assert_allclose(float(value), total / (steps - 1), rtol=1e-5)

@@ -484,6 +484,33 @@ def test_region_weighted_losses_agree(region):
     np.testing.assert_allclose(value, torch_value.item(), rtol=1e-5)
 
 
+def test_contact_head_losses_and_gradients_agree():
+    """`model.contact_head` in both frameworks: the key map fits it, and the loss (MSE plus the
+    weighted contact cross-entropy and squared indentation) and the head's gradients agree."""
+    config = config_lib.replace(
+        tiny(fusion="concat", contact_head=True), train={"contact_weight": 0.5}
+    )
+    net, params = random_weights(config, 3)
+    shapes = {key: tuple(value.shape) for key, value in net.state_dict().items()}
+    assert shapes == convert.expected_torch_shapes(config)
+    rng = np.random.default_rng(6)
+    contact = (rng.random((B, T)) < 0.5).astype(np.float32)
+    state = np.stack([contact, rng.random((B, T)).astype(np.float32)], axis=-1)
+    batch = {**make_batch(5), "contact_state": state}
+    with jax.disable_jit():
+        value, grads = jax.value_and_grad(model.loss)(params, config, batch, context_frames=4)
+    torch_value = torch_ref.loss(net, torch_ref.to_torch_batch(batch), config, context_frames=4)
+    np.testing.assert_allclose(value, torch_value.item(), rtol=1e-5)
+    torch_value.backward()
+    torch_grads = convert.params_from_torch(
+        {name: p.grad for name, p in net.named_parameters()}, config
+    )
+    for name in ("kernel", "bias"):
+        assert_close_relative(
+            grads["contact_head"][name], torch_grads["contact_head"][name], 1e-4, name
+        )
+
+
 # --------------------------------------------------------------------------------------------
 # Training
 

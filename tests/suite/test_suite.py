@@ -562,3 +562,23 @@ def test_controls_are_checked():
     bad["ceilings"] = {"draws": 4}
     with pytest.raises(spec.SuiteError, match="unknown keys"):
         spec.validate(bad, "paper.json")
+
+
+def test_a_condition_fed_differently_is_still_one_input_apart_from_none():
+    """The with-sense side of a pair may feed its sense its own way (condition_next,
+    condition_skip: fields that mean nothing without a condition); two configs that both have
+    a condition sense, or that differ in anything else too, are not one input apart."""
+    configs = pathlib.Path(__file__).resolve().parents[2] / "configs"
+    with_ = config_lib.load(configs / "vision_tactile_action.json")
+    without = config_lib.load(configs / "vision_action.json")
+    fed = config_lib.replace(with_, model={"condition_next": True, "condition_skip": True})
+    for pair in ((with_, without), (fed, without), (without, fed)):
+        input_, used, unused = suite_report.one_input_apart(*pair)
+        assert input_ == "condition" and used.model.condition == "tactile"
+        assert unused.model.condition == "none"
+    assert suite_report.one_input_apart(fed, with_) is None  # both have touch
+    wider = config_lib.replace(fed, model={"width": 0.5})
+    assert suite_report.one_input_apart(wider, without) is None
+    assert suite_report.one_input_apart(
+        with_, config_lib.replace(with_, model={"use_action": False})
+    )

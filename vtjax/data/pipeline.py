@@ -173,6 +173,34 @@ def select_starts(trial: Trial, seq_len: int, stride: int = 1, windows: str = "a
     ]
 
 
+CONTACT_COLUMNS = ("contact", "indentation_mm")  # what `model.contact_head` learns to predict
+
+
+def contact_targets(trial: Trial) -> np.ndarray:
+    """The per-frame contact targets of `trial` `[T, 2]` float32: state.csv's `contact` (1 in
+    contact, 0 not) and `indentation_mm` (the gel's indentation in mm), the targets of the
+    auxiliary contact head (docs/model.md, section 8)."""
+    state = trial.state or {}
+    missing = [c for c in CONTACT_COLUMNS if c not in state]
+    where = f"{trial.path / 'state.csv'}" if trial.path is not None else f"{trial.name}: state.csv"
+    if missing:
+        raise DataError(
+            f"{where} has no {missing} column: model.contact_head=true learns the per-frame "
+            f"{' and '.join(CONTACT_COLUMNS)} columns. Fix: add them to state.csv, or set "
+            "model.contact_head=false"
+        )
+    table = np.stack([np.asarray(state[c], dtype=np.float64) for c in CONTACT_COLUMNS], axis=1)
+    bad = np.flatnonzero(~np.isfinite(table).all(axis=1))
+    if bad.size:
+        row = int(bad[0])
+        values = dict(zip(CONTACT_COLUMNS, table[row].tolist(), strict=True))
+        raise DataError(
+            f"{where} line {row + 2} (frame {row}): {values} is not finite. Fix: give a "
+            "number in every contact column of every frame"
+        )
+    return table.astype(np.float32)
+
+
 def box_mask(box: Sequence[float], height: int, width: int) -> np.ndarray:
     """[H, W] float32, 1 on every pixel that the (y0, x0, y1, x1) fraction box touches."""
     y0, x0, y1, x1 = box
@@ -202,6 +230,7 @@ class WindowIterator:
       action [B, T, A] float32, normalised with ``stats``
       trial [B] int32 index into ``trial_names``; start [B] int32 first frame of the window
       with occlusion: vision_input [B, T, H, W, 3] (box zeroed), occlusion_mask [B, T, H, W, 1].
+      with contact_state: contact_state [B, T, 2] float32 (`contact_targets`).
     With drop_remainder every batch has batch_size windows; without it the last may be smaller.
 
     ``batch_size`` is the global batch. In a run of ``process_count`` processes, the process
@@ -235,6 +264,7 @@ class WindowIterator:
         windows: str = "all",
         process_index: int = 0,
         process_count: int = 1,
+        contact_state: bool = False,
     ):
         if seq_len < 1 or stride < 1 or batch_size < 1:
             raise ValueError("seq_len, stride and batch_size must be positive")
@@ -266,6 +296,7 @@ class WindowIterator:
                 raise ValueError(f"occlusion='state' needs state.csv boxes; missing in {missing}")
         # Normalise once: every window then slices ready-made float32 actions.
         self._actions = [normalize_actions(t.actions, stats) for t in self.trials]
+        self._contact = [contact_targets(t) for t in self.trials] if contact_state else None
         self.windows = np.array(
             [
                 (i, s)
@@ -339,6 +370,8 @@ class WindowIterator:
             "trial": picked[:, 0].astype(np.int32),
             "start": picked[:, 1].astype(np.int32),
         }
+        if self._contact is not None:
+            batch["contact_state"] = np.stack([self._contact[i][s : s + T] for i, s in picked])
         if self.occlusion is not None:
             mask = self._occlusion_mask(picked, vision.shape[2], vision.shape[3])
             batch["occlusion_mask"] = mask

@@ -90,11 +90,12 @@ def rollout(
 
     batch holds `[B, T, H, W, 3]` frames under "vision"/"tactile" (and optionally "vision_input")
     and `[B, T, A]` actions under "action". The action fed at step t is that of frame
-    t + `model.action_offset`. With `return_aux`, also returns per-step "masks"
+    t + `model.action_offset`. With `return_aux` true, also returns per-step "masks"
     `[B, T-1, H, W, N+1]`, "kernels" `[B, T-1, k, k, N]` and the fused "latent" f_c
     `[B, T-1, H/8, W/8, C]` (with CBAM fusion also its "channel_attention" and
-    "spatial_attention" gates, `vtjax.model.predictor.step`). `model.unroll` unrolls the loop (same
-    numbers, longer compile).
+    "spatial_attention" gates, with `model.contact_head` "contact" `[B, T-1, 2]`,
+    `vtjax.model.predictor.step`); `return_aux` a tuple of those names returns only them (the
+    loss keeps "contact" alone). `model.unroll` unrolls the loop (same numbers, longer compile).
     """
     model = config.model
     frames, condition = model_inputs(config, batch)
@@ -120,6 +121,8 @@ def rollout(
         prediction, state, aux = predictor.step(
             params, config, state, frame, condition_frame, action
         )
+        if isinstance(return_aux, tuple):
+            aux = {name: aux[name] for name in return_aux}
         return (state, prediction), (prediction, aux if return_aux else None)
 
     body = checkpointed(body, model.remat)
@@ -189,6 +192,7 @@ def loss(
     channels and steps. With `train.loss_after_context`, only frames t >= context_frames count
     (Finn's loss); with `train.region_weight`, each frame's error is the weighted mean of
     `frame_errors` (`loss_weights`)."""
+    contact_head = config.model.contact_head
     predictions = rollout(
         params,
         config,
@@ -196,12 +200,28 @@ def loss(
         context_frames=context_frames,
         ground_truth_count=ground_truth_count,
         key=key,
+        return_aux=("contact",) if contact_head else False,
     )
+    if contact_head:
+        predictions, aux = predictions
     targets = batch[config.model.target][:, 1:]
     per_step = jnp.mean(frame_errors(predictions, targets, loss_weights(config, batch)), axis=0)
+    if contact_head:
+        contact = contact_loss(aux["contact"], batch["contact_state"][:, 1:])
+        per_step = per_step + config.train.contact_weight * jnp.mean(contact, axis=0)
     if config.train.loss_after_context:
         per_step = per_step[context_frames - 1 :]
     return jnp.mean(per_step)
+
+
+def contact_loss(predicted: jax.Array, state: jax.Array) -> jax.Array:
+    """The contact head's loss per predicted frame `[B, T-1]`: the binary cross-entropy of the
+    contact logit `predicted[..., 0]` against state.csv's contact (0 or 1) plus the squared error
+    of the indentation `predicted[..., 1]` in mm; predicted and state `[B, T-1, 2]`."""
+    logit, indentation = predicted[..., 0], predicted[..., 1]
+    contact, target_indentation = state[..., 0], state[..., 1]
+    cross_entropy = jnp.logaddexp(0.0, logit) - contact * logit
+    return cross_entropy + jnp.square(indentation - target_indentation)
 
 
 loss_and_grad = compiler.jit(jax.value_and_grad(loss), static_argnames=("config", "context_frames"))

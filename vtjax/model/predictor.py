@@ -25,7 +25,10 @@ t + 1 (6 input channels), `model.condition_skip` adds the condition encoder's en
 the decoder's skips, `model.cbam_min_hidden` floors CBAM's hidden width, and
 `model.generated_image` adds Finn et al.'s "from scratch" image (conv1x1 -> 3 of the decoder's
 last features, sigmoid) as one more composited candidate with its own mask N + 1, so the model
-can paint what no kernel can move from x_t (a contact that appears on a flat gel).
+can paint what no kernel can move from x_t (a contact that appears on a flat gel), and
+`model.contact_head` adds an auxiliary head on f_c (spatial mean and max, dense -> 2) that
+predicts the predicted frame's contact logit and indentation (mm), so that the fused latent has
+to carry the contact state (a departure from the paper; its loss is `multistep.contact_loss`).
 
 Decisions where the paper is silent (also in the README): LayerNorm eps 1e-5 (1e-12 for TF
 parity via `model.layer_norm_epsilon`); one fusion ConvLSTM by default (Figure 2's caption says
@@ -239,6 +242,8 @@ def init_params(config: Config, key: jax.Array) -> dict:
             jax.random.fold_in(k_logits, 1), 1, scaled(64, width), 3
         )
     params["mask_decoder"] = decoder
+    if model.contact_head:  # its own key, so that the other parameters stay those without it
+        params["contact_head"] = layers.init_dense(jax.random.fold_in(key, 1), 2 * latent, 2)
     return params
 
 
@@ -306,7 +311,8 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
     `[B, H, W, N+1]` (`[B, H, W, N+2]` with `model.generated_image`, the last weighting the
     generated image), "kernels": `[B, k, k, N]`, "latent": f_c `[B, H/8, W/8, 64w]`}, and with
     the ConvLSTM + CBAM fusion also CBAM's gates "channel_attention" `[B, 128w]` and
-    "spatial_attention" `[B, H/8, W/8, 1]`.
+    "spatial_attention" `[B, H/8, W/8, 1]`, and with `model.contact_head` "contact" `[B, 2]`
+    (the predicted frame's contact logit and indentation in mm).
     """
     model = config.model
     eps = model.layer_norm_epsilon
@@ -388,4 +394,7 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
     aux = {"masks": masks, "kernels": kernels, "latent": latent}
     if model.fusion == "convlstm_cbam":
         aux.update(attention)
+    if model.contact_head:
+        pooled = jnp.concatenate([jnp.mean(latent, axis=(1, 2)), jnp.max(latent, axis=(1, 2))], -1)
+        aux["contact"] = layers.dense(params["contact_head"], pooled, dtype)
     return prediction, new_state, aux

@@ -339,6 +339,7 @@ class Predictor(nn.Module):
         self.mask_decoder = MaskDecoder(
             ch, m.num_kernels + 1 + m.generated_image, eps, 1 + m.condition_skip, m.generated_image
         )
+        self.contact_head = nn.Linear(2 * ch(64), 2) if m.contact_head else None
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -355,7 +356,8 @@ class Predictor(nn.Module):
 
         Returns (prediction `[B, 3, H, W]`, new state, aux) with aux = {"masks" `[B, N+1, H, W]`
         (N+2 with `generated_image`),
-        "kernels" `[B, N, k, k]`, "latent" f_c `[B, 64w, H/8, W/8]`}; state None starts a sequence.
+        "kernels" `[B, N, k, k]`, "latent" f_c `[B, 64w, H/8, W/8]`}, with `contact_head` also
+        "contact" `[B, 2]` (contact logit, indentation in mm); state None starts a sequence.
         """
         state, new_state = state or {}, {}
         z, skips, new_state["target"] = self.target_encoder(frame, state.get("target"))
@@ -382,7 +384,11 @@ class Predictor(nn.Module):
         if image is not None:  # the generated image is the last candidate (mask N + 1)
             transformed = torch.cat([transformed, image[:, None]], dim=1)
         prediction = composite(frame, transformed, masks)
-        return prediction, new_state, {"masks": masks, "kernels": kernels, "latent": latent}
+        aux = {"masks": masks, "kernels": kernels, "latent": latent}
+        if self.contact_head is not None:
+            pooled = torch.cat([latent.mean(dim=(2, 3)), latent.amax(dim=(2, 3))], dim=1)
+            aux["contact"] = self.contact_head(pooled)
+        return prediction, new_state, aux
 
     def forward(
         self,
@@ -392,8 +398,10 @@ class Predictor(nn.Module):
         *,
         context_frames: int = 1,
         ground_truth_mask: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """Predicts frames 1..T-1 of a window: frames `[B, T, 3, H, W]` -> `[B, T-1, 3, H, W]`.
+        return_contact: bool = False,
+    ):
+        """Predicts frames 1..T-1 of a window: frames `[B, T, 3, H, W]` -> `[B, T-1, 3, H, W]`
+        (with `return_contact`, also the contact head's outputs `[B, T-1, 2]`).
 
         condition `[B, T, 3, H, W]` and actions `[B, T, A]` when the config uses them; the action
         fed at step t is that of frame t + `action_offset`, the condition that of frame t (and
@@ -405,7 +413,7 @@ class Predictor(nn.Module):
         b, t = frames.shape[:2]
         if ground_truth_mask is None:
             ground_truth_mask = context_mask(t - 1, b, context_frames, frames.device)
-        state, prediction, predictions = None, torch.zeros_like(frames[:, 0]), []
+        state, prediction, predictions, contacts = None, torch.zeros_like(frames[:, 0]), [], []
         for i in range(t - 1):
             use_truth = ground_truth_mask[i].view(b, 1, 1, 1)
             frame = torch.where(use_truth, frames[:, i], prediction)
@@ -414,13 +422,16 @@ class Predictor(nn.Module):
                 condition_frame = condition[:, i]
                 if self.condition_next:
                     condition_frame = torch.cat([condition_frame, condition[:, i + 1]], dim=1)
-            prediction, state, _ = self.step(
+            prediction, state, aux = self.step(
                 frame,
                 condition_frame,
                 actions[:, i + self.action_offset] if self.use_action else None,
                 state,
             )
             predictions.append(prediction)
+            contacts.append(aux.get("contact"))
+        if return_contact:
+            return torch.stack(predictions, dim=1), torch.stack(contacts, dim=1)
         return torch.stack(predictions, dim=1)
 
 
@@ -430,18 +441,19 @@ def context_mask(steps: int, batch: int, context_frames: int, device=None) -> to
     return (t < context_frames).expand(steps, batch)
 
 
-BATCH_KEYS = ("vision", "tactile", "vision_input", "occlusion_mask", "action")
+BATCH_KEYS = ("vision", "tactile", "vision_input", "occlusion_mask", "action", "contact_state")
 
 
 def to_torch_batch(batch: dict) -> dict[str, torch.Tensor]:
     """The arrays of a vtjax batch that the model and its loss read, as float32 tensors: NHWC
     frames `[B, T, H, W, 3]` (and masks `[B, T, H, W, 1]`) become NCHW `[B, T, 3, H, W]`;
-    actions `[B, T, A]` stay as they are."""
+    actions `[B, T, A]` and the contact targets `[B, T, 2]` stay as they are."""
     out = {}
     for key in BATCH_KEYS:
         if key in batch:
             tensor = torch.as_tensor(np.asarray(batch[key]), dtype=torch.float32)
-            out[key] = tensor if key == "action" else tensor.permute(0, 1, 4, 2, 3).contiguous()
+            frames = tensor.ndim == 5
+            out[key] = tensor.permute(0, 1, 4, 2, 3).contiguous() if frames else tensor
     return out
 
 
@@ -452,8 +464,10 @@ def rollout(
     *,
     context_frames: int,
     ground_truth_mask: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """The model's predictions `[B, T-1, 3, H, W]` for a `to_torch_batch` batch.
+    return_contact: bool = False,
+):
+    """The model's predictions `[B, T-1, 3, H, W]` for a `to_torch_batch` batch (with
+    `return_contact`, also the contact head's outputs `[B, T-1, 2]`).
 
     Occluded vision frames (`batch["vision_input"]`) are what the model sees when present; the
     clean `batch["vision"]` stays the target.
@@ -469,6 +483,7 @@ def rollout(
         batch.get("action"),
         context_frames=context_frames,
         ground_truth_mask=ground_truth_mask,
+        return_contact=return_contact,
     )
 
 
@@ -483,10 +498,20 @@ def loss(
     """Mean squared error over the predicted frames (paper Eq. 2); with
     `train.loss_after_context`, only frames t >= context_frames count; with
     `train.region_weight`, each frame's error is weighted by 1 + weight * region (the moving
-    region or the occlusion box), normalised by the sum of the weights."""
+    region or the occlusion box), normalised by the sum of the weights; with
+    `model.contact_head`, each frame's term adds `train.contact_weight` times the batch mean of
+    the contact logit's binary cross-entropy plus the indentation's squared error (mm)."""
+    contact_head = config.model.contact_head
     predictions = rollout(
-        model, batch, config, context_frames=context_frames, ground_truth_mask=ground_truth_mask
+        model,
+        batch,
+        config,
+        context_frames=context_frames,
+        ground_truth_mask=ground_truth_mask,
+        return_contact=contact_head,
     )
+    if contact_head:
+        predictions, contact = predictions
     targets = batch[config.model.target]
     squared = (predictions - targets[:, 1:]).square()
     weights = torch.ones_like(squared[:, :, :1])
@@ -500,6 +525,11 @@ def loss(
         weights = weights + t.region_weight * region
     weights = weights.expand_as(squared)
     per_step = ((weights * squared).sum(dim=(2, 3, 4)) / weights.sum(dim=(2, 3, 4))).mean(dim=0)
+    if contact_head:
+        state = batch["contact_state"][:, 1:]
+        bce = F.binary_cross_entropy_with_logits(contact[..., 0], state[..., 0], reduction="none")
+        squared_mm = (contact[..., 1] - state[..., 1]).square()
+        per_step = per_step + t.contact_weight * (bce + squared_mm).mean(dim=0)
     if t.loss_after_context:
         per_step = per_step[context_frames - 1 :]
     return per_step.mean()

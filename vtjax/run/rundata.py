@@ -144,6 +144,7 @@ def train_iterator(config: Config, run_data: RunData) -> data.WindowIterator:
         drop_remainder=True,
         process_index=jax.process_index(),
         process_count=jax.process_count(),
+        contact_state=config.model.contact_head,
     )
 
 

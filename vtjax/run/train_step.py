@@ -78,12 +78,15 @@ def _make_train_step(config: Config, mesh: Mesh | None):
 
 def train_batch(config: Config, batch: dict) -> dict:
     """The arrays the loss reads; the rest (trial names, masks) stays on the host, except the
-    occlusion box when the loss weights it (`train.loss_region = "box"`)."""
+    occlusion box when the loss weights it (`train.loss_region = "box"`) and the contact
+    targets of `model.contact_head`."""
     keep = {config.model.target, "action", "vision_input"}
     if config.model.condition != "none":
         keep.add(config.model.condition)
     if config.train.region_weight > 0 and config.train.loss_region == "box":
         keep.add("occlusion_mask")
+    if config.model.contact_head:
+        keep.add("contact_state")
     return {key: batch[key] for key in keep if key in batch}
 
 

@@ -125,9 +125,14 @@ def group_table(suite: dict, group: str, scores: dict) -> dict:
     return out
 
 
+# Model fields that say how the condition sense is fed; a config without one has them off.
+CONDITION_FEEDS = ("condition_next", "condition_skip")
+
+
 def one_input_apart(a: Config, b: Config) -> tuple[str, Config, Config] | None:
     """(input, config with it, config without it) when `a` and `b` differ by one input alone:
-    "condition" (one has a condition sense, the other `model.condition="none"`) or "action"
+    "condition" (one has a condition sense, the other `model.condition="none"`; the first may
+    also feed it differently, `CONDITION_FEEDS`, which mean nothing without one) or "action"
     (`model.use_action`); None otherwise."""
     da = {**config_lib.to_dict(a), "name": ""}
     db = {**config_lib.to_dict(b), "name": ""}
@@ -135,7 +140,9 @@ def one_input_apart(a: Config, b: Config) -> tuple[str, Config, Config] | None:
     if da != db:
         return None
     differ = {key for key in ma if ma[key] != mb[key]}
-    if differ == {"condition"} and "none" in (a.model.condition, b.model.condition):
+    if "condition" in differ and differ <= {"condition", *CONDITION_FEEDS}:
+        if "none" not in (a.model.condition, b.model.condition):
+            return None
         return ("condition", b, a) if a.model.condition == "none" else ("condition", a, b)
     if differ == {"use_action"}:
         return ("action", a, b) if a.model.use_action else ("action", b, a)
