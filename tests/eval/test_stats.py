@@ -128,6 +128,9 @@ def test_intervals_are_reproducible_and_checked():
         ("better", 0.01, 0.02, 0.0, "reproduced"),
         ("better", -0.01, 0.02, 0.0, "inconclusive"),
         ("better", -0.02, -0.01, 0.0, "contradicted"),
+        ("better", -0.001, 0.004, 0.005, "contradicted"),  # any gain below the margin
+        ("better", -0.001, 0.006, 0.005, "inconclusive"),
+        ("better", 0.001, 0.004, 0.005, "reproduced"),  # significant, if small
         ("at_least_as_good", -0.004, 0.01, 0.005, "reproduced"),
         ("at_least_as_good", -0.006, 0.01, 0.005, "inconclusive"),
         ("at_least_as_good", -0.02, -0.006, 0.005, "contradicted"),

@@ -582,3 +582,30 @@ def test_a_condition_fed_differently_is_still_one_input_apart_from_none():
     assert suite_report.one_input_apart(
         with_, config_lib.replace(with_, model={"use_action": False})
     )
+
+
+def test_a_finding_contradicted_below_the_margin_says_so():
+    """`better` contradicted by an interval below 0 reads "opposite side"; by one between 0
+    and the margin, "below the margin" (stats.verdict's equivalence bound)."""
+    from vtjax.suite import markdown
+
+    def comparison(low, high, margin=0.002):
+        verdict = stats.verdict("better", low, high, margin)
+        gain = {"mean": (low + high) / 2, "low": low, "high": high, "seeds": 2}
+        return {
+            "a": "A",
+            "b": "B",
+            "expect": "better",
+            "margin": margin,
+            "improvement": gain,
+            "verdict": verdict,
+        }
+
+    below = comparison(-0.0004, 0.0004)
+    opposite = comparison(-0.004, -0.001)
+    assert below["verdict"] == opposite["verdict"] == "contradicted"
+    assert comparison(0.0001, 0.0004)["verdict"] == "reproduced"
+    text = markdown.sentence({"verdict": "contradicted", "comparisons": [below]})
+    assert "below the margin" in text and "opposite" not in text
+    text = markdown.sentence({"verdict": "contradicted", "comparisons": [opposite]})
+    assert "opposite side" in text and "margin" not in text

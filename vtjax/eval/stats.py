@@ -16,9 +16,15 @@ seed, so a report is reproducible.
 Verdicts on a paired improvement d of A over B (positive = A better, in the metric's units) with
 interval [lo, hi] and a margin m >= 0 (a fraction of B's mean score, default 5 %):
 
-- "better":           reproduced if lo > 0;   contradicted if hi < 0;  else inconclusive.
+- "better":           reproduced if lo > 0;   contradicted if hi < m;  else inconclusive.
 - "at_least_as_good": reproduced if lo > -m;  contradicted if hi < -m; else inconclusive.
 - "no_better":        reproduced if hi < m;   contradicted if lo > m;  else inconclusive.
+
+"better" is contradicted by an interval below the margin, not only below 0: a gain that is
+surely smaller than m is no gain worth the claim (the one-sided equivalence bound that
+"no_better" is reproduced by), and more seeds would only narrow that interval around its
+negligible mean. A gain that is both significant (lo > 0) and surely below m counts as
+reproduced: the claim says A is better, and it is.
 
 A comparison resting on fewer than `MIN_SEEDS` seeds of either config is inconclusive whatever
 its interval: with one training per config the interval resamples test trials alone, so it
@@ -156,7 +162,7 @@ def verdict(
     """The verdict on an improvement interval [low, high] of A over B, from `seeds` seeds of the
     config with fewer (module docstring)."""
     rules = {  # expectation -> (reproduced when, contradicted when)
-        "better": (low > 0, high < 0),
+        "better": (low > 0, high < margin),
         "at_least_as_good": (low > -margin, high < -margin),
         "no_better": (high < margin, low > margin),
     }

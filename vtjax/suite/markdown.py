@@ -117,7 +117,8 @@ def findings_markdown(report: dict) -> str:
     lines += [
         "Each comparison is the improvement of A over B on the same test trials (positive: A "
         "better), mean [95 % interval]. Method: " + report["method"] + ". Verdicts: `better` is "
-        "reproduced when the interval lies above 0 and contradicted when below; "
+        "reproduced when the interval lies above 0 and contradicted when it lies below "
+        "+margin (below 0, or a gain surely smaller than the margin); "
         "`at_least_as_good` is reproduced when the interval lies above -margin and contradicted "
         "when below it; `no_better` is reproduced when it lies below +margin and contradicted "
         "when above it; margin = 5 % of B's mean; a comparison with fewer than "
@@ -172,11 +173,19 @@ def sentence(finding: dict) -> str:
         return "Every comparison's interval lies on the side the paper's claim predicts."
     if verdict == "contradicted":
         bad = [c for c in parts if c["verdict"] == "contradicted"]
-        return (
-            "The interval of "
-            + ", ".join(f"{c['a']} vs {c['b']}" for c in bad)
-            + " lies on the opposite side of the claim."
-        )
+        small = [c for c in bad if c["expect"] == "better" and c["improvement"]["high"] >= 0]
+        opposite = [c for c in bad if c not in small]
+        said = []
+        if opposite:
+            pairs = ", ".join(f"{c['a']} vs {c['b']}" for c in opposite)
+            said.append(f"The interval of {pairs} lies on the opposite side of the claim.")
+        if small:
+            pairs = ", ".join(f"{c['a']} vs {c['b']} (margin {c['margin']:.5f})" for c in small)
+            said.append(
+                f"The interval of {pairs} lies below the margin: any gain is smaller than it, "
+                "and more seeds would only narrow the interval around that negligible mean."
+            )
+        return " ".join(said)
     unsure = [c for c in parts if c["verdict"] == "inconclusive"]
     few = [c for c in unsure if c["improvement"]["seeds"] < stats.MIN_SEEDS]
     if few:
