@@ -308,19 +308,19 @@ def test_window_selection_keeps_windows_where_contact_changes(tmp_path, objects)
             assert start in data.select_starts(ds.trials[it.trial_names[trial]], SEQ, 1, windows)
 
 
-def test_window_selection_without_a_contact_column_names_the_field_and_the_fix(tmp_path, ds):
-    root = tmp_path / "recorded"
+def without_column(ds, root: pathlib.Path, column: str) -> data.Dataset:
+    """A copy of `ds` at `root` whose state.csv files lack `column`, loaded."""
     shutil.copytree(ds.root, root)
     for path in root.glob("trial_*/state.csv"):
         lines = path.read_text().splitlines()
-        column = lines[0].split(",").index("contact")
-        path.write_text(
-            "\n".join(
-                ",".join(v for j, v in enumerate(line.split(",")) if j != column) for line in lines
-            )
-            + "\n"
-        )
-    recorded = data.load_dataset(root, image_size=SIZE, min_frames=SEQ)
+        index = lines[0].split(",").index(column)
+        kept = [",".join(v for j, v in enumerate(ln.split(",")) if j != index) for ln in lines]
+        path.write_text("\n".join(kept) + "\n")
+    return data.load_dataset(root, image_size=SIZE, min_frames=SEQ)
+
+
+def test_window_selection_without_a_contact_column_names_the_field_and_the_fix(tmp_path, ds):
+    recorded = without_column(ds, tmp_path / "recorded", "contact")
     name = recorded.names[0]
     assert data.select_starts(recorded.trials[name], SEQ) == data.window_starts(FRAMES, SEQ)
     with pytest.raises(data.DataError, match=r"no 'contact' column.*data\.windows.*Fix:"):
@@ -347,13 +347,7 @@ def test_contact_state_holds_each_window_frames_contact_and_indentation(ds, spli
 
 def test_contact_state_without_the_columns_names_the_file_and_the_fix(tmp_path, ds):
     root = tmp_path / "recorded"
-    shutil.copytree(ds.root, root)
-    for path in root.glob("trial_*/state.csv"):
-        lines = path.read_text().splitlines()
-        column = lines[0].split(",").index("indentation_mm")
-        kept = [",".join(v for j, v in enumerate(ln.split(",")) if j != column) for ln in lines]
-        path.write_text("\n".join(kept) + "\n")
-    recorded = data.load_dataset(root, image_size=SIZE, min_frames=SEQ)
+    recorded = without_column(ds, root, "indentation_mm")
     pattern = r"state\.csv has no \['indentation_mm'\] column.*model\.contact_head=false"
     with pytest.raises(data.DataError, match=pattern) as caught:
         make(
