@@ -182,8 +182,8 @@ def sentence(finding: dict) -> str:
         if small:
             pairs = ", ".join(f"{c['a']} vs {c['b']} (margin {c['margin']:.5f})" for c in small)
             said.append(
-                f"The interval of {pairs} lies below the margin: any gain is smaller than it, "
-                "and more seeds would only narrow the interval around that negligible mean."
+                f"The interval of {pairs} lies below the margin: the data rule out a gain as "
+                "large as the margin."
             )
         return " ".join(said)
     unsure = [c for c in parts if c["verdict"] == "inconclusive"]
