@@ -16,8 +16,8 @@ from vtjax import compiler
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
-# A process that compiles one vtjax function, then reports where the cache was and how many
-# programs JAX compiled and loaded from it.
+# A process that compiles one vtjax function, then reports where the cache was, its size bound
+# and how many programs JAX compiled and loaded from it.
 _CHILD = """
 import json, jax, jax.numpy as jnp
 events = []
@@ -27,32 +27,6 @@ f = compiler.jit(lambda x: jnp.tanh(x @ x.T).sum())
 f(jnp.ones((64, 64)))
 print(json.dumps({
     "cache": compiler.describe()["compilation_cache"],
-    "misses": events.count("/jax/compilation_cache/cache_misses"),
-    "hits": events.count("/jax/compilation_cache/cache_hits"),
-}))
-"""
-
-
-# A process that runs one step of the tiny test config's train step (a 1/8-width model on 32x32
-# frames) on zeros, then reports as `_CHILD` does, with the cache's size bound.
-_TRAIN_STEP_CHILD = """
-import json, sys, jax, numpy as np
-events = []
-jax.monitoring.register_event_listener(lambda name, **kw: events.append(name))
-sys.path.insert(0, sys.argv[1])
-from _run_helpers import tiny_config
-from vtjax import compiler
-from vtjax.run import state, train_step
-config = tiny_config(sys.argv[2])
-shape = (config.train.batch_size, config.data.seq_len, 32, 32, 3)
-rows = {"vision": np.zeros(shape, np.float32), "tactile": np.zeros(shape, np.float32),
-        "action": np.zeros(shape[:2] + (6,), np.float32)}
-step = train_step.make_train_step(config)
-batch = train_step.place_batch(train_step.train_batch(config, rows))
-_, out = step(state.init_state(config), batch)
-jax.block_until_ready(out)
-print(json.dumps({
-    "cache": compiler.describe()["compilation_cache"],
     "max_size": jax.config.jax_compilation_cache_max_size,
     "misses": events.count("/jax/compilation_cache/cache_misses"),
     "hits": events.count("/jax/compilation_cache/cache_hits"),
@@ -60,14 +34,12 @@ print(json.dumps({
 """
 
 
-def _child(
-    env_extra: dict[str, str], home: pathlib.Path, script: str = _CHILD, args: tuple = ()
-) -> dict:
+def _child(env_extra: dict[str, str], home: pathlib.Path) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "VTJAX_", "XDG_"))}
     env.update(HOME=str(home), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", **env_extra)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
     out = subprocess.run(
-        [sys.executable, "-c", script, *map(str, args)],
+        [sys.executable, "-c", _CHILD],
         env=env,
         capture_output=True,
         text=True,
@@ -99,34 +71,26 @@ def test_cache_dir_order_of_precedence(monkeypatch, tmp_path):
         jax.config.update("jax_compilation_cache_dir", users)
 
 
-def test_second_process_loads_the_program_from_the_default_cache(tmp_path):
+def test_second_process_loads_the_program_from_the_bounded_default_cache_without_warnings(
+    tmp_path,
+):
+    """The default cache serves a second process, and nothing is compiled anew. It also guards
+    the cache on an install without torch: bounding its size (`jax_compilation_cache_max_size`)
+    makes JAX take a file lock on every read and write, whatever the program, and without the
+    `filelock` package each of them failed with a warning ("Please install the filelock
+    package") and the folder stayed empty. That part fails only where filelock is missing
+    (torch brings it); tests/test_install.py checks the declaration itself."""
     home = tmp_path / "home"
     first = _child({}, home)
     folder = home / ".cache" / "vtjax" / "xla"
-    assert first["cache"] == str(folder)
-    assert first["misses"] >= 1 and first["hits"] == 0
-    assert any(folder.iterdir()), "the compiled program was not written to the cache"
-    second = _child({}, home)
-    assert second["hits"] == first["misses"] and second["misses"] == 0
-
-
-def test_a_second_run_loads_the_train_step_from_the_bounded_cache_without_warnings(tmp_path):
-    """Guards the cache on an install without torch: bounding its size
-    (`jax_compilation_cache_max_size`) makes JAX take a file lock, and without the `filelock`
-    package every cache read and write failed with a warning ("Please install the filelock
-    package") and the folder stayed empty. This test fails only where filelock is missing: in
-    an environment with torch installed (which brings filelock) it passed before filelock was
-    declared too; tests/test_install.py checks the declaration itself."""
-    home, arguments = tmp_path / "home", (ROOT / "tests", tmp_path / "synthetic")
-    first = _child({}, home, _TRAIN_STEP_CHILD, arguments)
-    folder = home / ".cache" / "vtjax" / "xla"
     written = sorted(p.name for p in folder.iterdir())
-    second = _child({}, home, _TRAIN_STEP_CHILD, arguments)
+    assert written, "the compiled program was not written to the cache"
+    second = _child({}, home)
     for run in (first, second):
         assert run["cache"] == str(folder)
         assert run["max_size"] == compiler.CACHE_MAX_BYTES
         assert "filelock" not in run["stderr"] and "compilation cache" not in run["stderr"]
-    assert first["misses"] >= 1 and first["hits"] == 0 and written
+    assert first["misses"] >= 1 and first["hits"] == 0
     assert second["hits"] == first["misses"] and second["misses"] == 0
     assert sorted(p.name for p in folder.iterdir()) == written  # read, nothing compiled anew
 
