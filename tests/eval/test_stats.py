@@ -1,5 +1,6 @@
 """Intervals and verdicts against independent computations: scipy's bootstrap, exact enumeration
-of the crossed bootstrap distribution, and the verdict table written out by hand."""
+of the crossed bootstrap distribution, the verdict table written out by hand, and the seed
+projection against generating variances and repeated simulated experiments."""
 
 import itertools
 
@@ -153,3 +154,85 @@ def test_combined_verdicts():
     assert stats.combine([]) == "inconclusive"
     with pytest.raises(ValueError, match="choose one of"):
         stats.verdict("worse", 0, 1)
+
+
+@pytest.mark.parametrize(
+    "expect,mean,margin,want",
+    [
+        ("better", 0.002, 0.005, 0.003),  # hi < margin decides first: 0.005 - 0.002
+        ("better", 0.004, 0.005, 0.004),  # lo > 0 decides first
+        ("better", -0.003, 0.005, 0.008),  # only hi < margin can be reached
+        ("better", 0.009, 0.005, 0.009),
+        ("at_least_as_good", 0.001, 0.005, 0.006),  # lo > -margin
+        ("at_least_as_good", -0.008, 0.005, 0.003),  # hi < -margin
+        ("at_least_as_good", -0.005, 0.005, 0.0),  # on the only bound
+        ("no_better", 0.001, 0.005, 0.004),
+        ("no_better", 0.007, 0.005, 0.002),
+    ],
+)
+def test_decision_distance_is_where_verdict_changes(expect, mean, margin, want):
+    """Written out by hand, and checked against `verdict` itself: an interval centred on the
+    mean is decided just inside the distance and not just outside it."""
+    distance = stats.decision_distance(expect, mean, margin)
+    assert distance == pytest.approx(want, abs=1e-12)
+    if distance > 0:
+        inside, outside = 0.999 * distance, 1.001 * distance
+        assert stats.verdict(expect, mean - inside, mean + inside, margin) != "inconclusive"
+        assert stats.verdict(expect, mean - outside, mean + outside, margin) == "inconclusive"
+
+
+def two_way(rng, seeds, trial_effect, seed_sd, residual_sd, shift=0.0):
+    """`[S, N]` cells: trial effects given, seed effects and residuals drawn."""
+    seed_effect = rng.normal(0.0, seed_sd, (seeds, 1))
+    return (
+        shift + trial_effect + seed_effect + rng.normal(0, residual_sd, (seeds, len(trial_effect)))
+    )
+
+
+def test_variance_components_recover_the_generating_variances():
+    rng = np.random.default_rng(3)
+    cells = two_way(rng, 400, rng.normal(0.0, 1.5, 400), seed_sd=2.0, residual_sd=0.5)
+    seed_var, trial_var, residual_var = stats.variance_components(cells)
+    np.testing.assert_allclose([seed_var, trial_var, residual_var], [4.0, 2.25, 0.25], rtol=0.2)
+    with pytest.raises(ValueError, match="2 seeds and 2 trials"):
+        stats.variance_components(cells[:1])
+
+
+def test_projected_half_width_matches_repeated_experiments():
+    """The projection's half-width at S seeds against the spread of the mean gain over 4000
+    simulated experiments of S seeds per config on N fresh trials (z times its standard
+    deviation), from components estimated on one large experiment; and S is the first seed
+    count whose projected half-width is below the one deciding needs."""
+    rng = np.random.default_rng(4)
+    n, shared_sd, gap_sd, seed_sd, residual_sd, gain = 10, 0.01, 0.002, 0.003, 0.002, 0.0015
+
+    def experiment(seeds):
+        shared = rng.normal(0.05, shared_sd, n)  # cancels in the pairing
+        gap = rng.normal(0.0, gap_sd, n)
+        a = two_way(rng, seeds, shared + gap, seed_sd, residual_sd)
+        b = two_way(rng, seeds, shared, seed_sd, residual_sd, shift=gain)
+        return a, b
+
+    big_a, big_b = experiment(300)
+    projection = stats.seeds_to_decide(big_a, big_b, "better", 0.004)
+    assert projection.needed_half_width == pytest.approx(0.004 - (big_b.mean() - big_a.mean()))
+    for seeds in (2, 6):
+        gains = [b.mean() - a.mean() for a, b in (experiment(seeds) for _ in range(4000))]
+        want = projection.z * np.std(gains)
+        assert projection.half_width(seeds) == pytest.approx(want, rel=0.1), seeds
+    assert projection.seeds is not None and not projection.more_than
+    assert projection.half_width(projection.seeds) < projection.needed_half_width
+    assert projection.half_width(projection.seeds - 1) >= projection.needed_half_width
+
+
+def test_no_number_of_seeds_decides_when_the_trials_alone_straddle_the_bound():
+    rng = np.random.default_rng(5)
+    shared = rng.normal(0.05, 0.01, 7)
+    a = two_way(rng, 3, shared + rng.normal(0.0, 0.01, 7), 0.0005, 0.0005)
+    b = two_way(rng, 3, shared, 0.0005, 0.0005)
+    projection = stats.seeds_to_decide(a, b, "at_least_as_good", 0.002)
+    assert projection.seeds is None
+    assert projection.half_width() >= projection.needed_half_width
+    # Near-identical trainings and a large gain: the fewest seeds that count suffice.
+    close = stats.seeds_to_decide(a, a + 0.02, "better", 0.002)
+    assert close.seeds == stats.MIN_SEEDS

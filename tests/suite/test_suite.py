@@ -609,3 +609,40 @@ def test_a_finding_contradicted_below_the_margin_says_so():
     assert "below the margin" in text and "opposite" not in text
     text = markdown.sentence({"verdict": "contradicted", "comparisons": [opposite]})
     assert "opposite side" in text and "margin" not in text
+
+
+def test_an_inconclusive_finding_says_what_more_seeds_would_do():
+    """The report's projection (`stats.seeds_to_decide`) reaches the finding's sentence: a
+    seed count for a comparison that more trainings would decide, and "any number of seeds"
+    for one whose test trials alone keep it undecided."""
+    from vtjax.suite import markdown, report
+
+    rng = np.random.default_rng(0)
+    shared = rng.normal(0.05, 0.01, 7)  # [N]: what both configs find hard
+    noise = rng.normal(0, 1e-4, (4, 2, 7))
+    trainings = np.array([[0.004], [-0.004]])  # [S, 1]: seeds that differ a lot
+    per_trial = rng.normal(0, 0.01, 7)  # trials on which the configs differ a lot
+    pairs = {
+        "X": (shared + trainings + noise[0], shared + 0.0003 - trainings + noise[1]),
+        "Y": (shared + per_trial + noise[2], shared + noise[3]),
+    }
+    results = []
+    for name, (a, b) in pairs.items():
+        scores = {
+            (config, "default"): [
+                {
+                    "trials": [f"t{i}" for i in range(7)],
+                    "variants": {"model": {"mae": {"per_trial": list(row)}}},
+                }
+                for row in cells
+            ]
+            for config, cells in ((f"{name}a", a), (f"{name}b", b))
+        }
+        spec = {"a": f"{name}a", "b": f"{name}b", "expect": "at_least_as_good", "metric": "mae"}
+        results.append(report.comparison_result(spec, scores))
+    assert [r["verdict"] for r in results] == ["inconclusive", "inconclusive"]
+    projected = results[0]["seeds_to_decide"]
+    assert projected["seeds"] is not None and results[1]["seeds_to_decide"]["seeds"] is None
+    text = markdown.sentence({"verdict": "inconclusive", "comparisons": results})
+    assert f"Xa vs Xb would need about {projected['seeds']} seeds per config" in text
+    assert "Ya vs Yb would stay undecided with any number of seeds on these 7 test trials" in text

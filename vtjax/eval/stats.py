@@ -34,11 +34,23 @@ its one-seed interval; docs/experiments.md).
 
 A finding of several comparisons is reproduced when all are, contradicted when any is, and
 inconclusive otherwise.
+
+How many seeds would decide an inconclusive comparison (`seeds_to_decide`) is a rough
+projection, not a test: it splits the paired difference's variance into a between-trial part,
+fixed by the N test trials, and a between-training part, which shrinks as 1/S, by the method of
+moments of a two-way (seed, trial) random-effects model, and asks for which S the normal
+interval's half-width would fall below the distance from the mean to the nearest bound that
+could decide it (`decision_distance`), if the mean stayed where it is. From two or three seeds
+the between-training variance is itself uncertain by a factor of several, so the number is a
+guide to the order of magnitude; when the between-trial part alone keeps the interval across the
+bound, no number of seeds decides the comparison on these trials.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import statistics
 
 import numpy as np
 
@@ -47,6 +59,7 @@ RESAMPLES = 4000
 RESAMPLE_SEED = 0
 MARGIN = 0.05
 MIN_SEEDS = 2
+MAX_PROJECTED_SEEDS = 100  # beyond this, seeds_to_decide says "more than"
 EXPECTATIONS = ("better", "at_least_as_good", "no_better")
 VERDICTS = ("reproduced", "contradicted", "inconclusive")
 METHOD = (
@@ -181,3 +194,86 @@ def combine(verdicts: list[str]) -> str:
     if "contradicted" in verdicts:
         return "contradicted"
     return "reproduced" if all(v == "reproduced" for v in verdicts) else "inconclusive"
+
+
+def decision_distance(expect: str, mean: float, margin: float) -> float:
+    """The largest interval half-width at which an interval centred on `mean` would be decided
+    by the rules of `verdict`: the distance from `mean` to the farthest bound on the side that
+    a narrower interval would clear (0 when `mean` sits on the only bound)."""
+    # expectation -> (bounds the low end must exceed, bounds the high end must stay under)
+    bounds = {
+        "better": ((0.0,), (margin,)),
+        "at_least_as_good": ((-margin,), (-margin,)),
+        "no_better": ((margin,), (margin,)),
+    }
+    if expect not in bounds:
+        raise ValueError(f"expect={expect!r}: choose one of {EXPECTATIONS}")
+    lows, highs = bounds[expect]
+    return float(max([0.0] + [mean - b for b in lows] + [b - mean for b in highs]))
+
+
+def variance_components(cells) -> tuple[float, float, float]:
+    """Method-of-moments variances of `cells` `[S, N]` under score = mean + seed + trial +
+    residual: (between seeds, between trials, residual), each >= 0. Needs S >= 2 and N >= 2."""
+    cells = _as_cells(cells)
+    seeds, trials = cells.shape
+    if seeds < 2 or trials < 2:
+        raise ValueError(f"variance components need 2 seeds and 2 trials, got shape {cells.shape}")
+    seed_means, trial_means = cells.mean(axis=1), cells.mean(axis=0)
+    residual = cells - seed_means[:, None] - trial_means[None, :] + cells.mean()
+    residual_var = float(np.sum(residual**2) / ((seeds - 1) * (trials - 1)))
+    seed_var = max(0.0, float(np.var(seed_means, ddof=1)) - residual_var / trials)
+    trial_var = max(0.0, float(np.var(trial_means, ddof=1)) - residual_var / seeds)
+    return seed_var, trial_var, residual_var
+
+
+@dataclasses.dataclass(frozen=True)
+class SeedProjection:
+    """`seeds_to_decide`'s answer. `seeds`: the seeds per config that would decide the
+    comparison (None when no number would on these trials; `MAX_PROJECTED_SEEDS` with
+    `more_than` when more would be needed). `needed_half_width`: the half-width that deciding
+    needs (`decision_distance`). `trial_variance` and `seed_variance`: the two parts of the mean
+    gain's variance, between trials (over N trials, fixed) and between trainings (times S seeds
+    per config), so `half_width(S)` is the projected interval's half-width."""
+
+    seeds: int | None
+    more_than: bool
+    needed_half_width: float
+    trial_variance: float
+    seed_variance: float
+    z: float
+
+    def half_width(self, seeds: float = math.inf) -> float:
+        return self.z * math.sqrt(self.trial_variance + self.seed_variance / seeds)
+
+    def as_dict(self) -> dict:
+        return {**dataclasses.asdict(self), "trial_half_width": self.half_width()}
+
+
+def seeds_to_decide(a, b, expect: str, margin: float, *, level: float = LEVEL) -> SeedProjection:
+    """Seeds per config at which A's improvement over B (`[Sa, N]`, `[Sb, N]`, lower is better,
+    trained independently) would be decided, projected from the variance components of each
+    config and of their per-trial difference (module docstring). Pass higher-is-better scores
+    negated."""
+    a, b = _as_cells(a), _as_cells(b)
+    if a.shape[1] != b.shape[1]:
+        raise ValueError(f"paired scores need the same test trials: {a.shape} against {b.shape}")
+    trials = a.shape[1]
+    z = statistics.NormalDist().inv_cdf(0.5 + level / 2)
+    needed = decision_distance(expect, float(b.mean() - a.mean()), margin)
+    seed_a, _, residual_a = variance_components(a)
+    seed_b, _, residual_b = variance_components(b)
+    difference = b.mean(axis=0) - a.mean(axis=0)  # [N]: the pairing removes shared trial effects
+    noise = residual_a / a.shape[0] + residual_b / b.shape[0]
+    trial_variance = max(0.0, float(np.var(difference, ddof=1)) - noise) / trials
+    seed_variance = seed_a + seed_b + (residual_a + residual_b) / trials
+    projection = SeedProjection(None, False, needed, trial_variance, seed_variance, z)
+    room = (needed / z) ** 2 - trial_variance
+    if room <= 0:
+        return projection
+    count = max(
+        MIN_SEEDS, math.floor(seed_variance / room) + 1
+    )  # the first S with half_width < needed
+    if count > MAX_PROJECTED_SEEDS:
+        return dataclasses.replace(projection, seeds=MAX_PROJECTED_SEEDS, more_than=True)
+    return dataclasses.replace(projection, seeds=count)

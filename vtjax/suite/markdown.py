@@ -195,8 +195,29 @@ def sentence(finding: dict) -> str:
             + ": an interval from one training per config leaves out the variation between"
             " trainings, so it cannot be judged yet."
         )
-    return (
+    said = (
         "The interval of "
         + ", ".join(f"{c['a']} vs {c['b']}" for c in unsure)
         + " straddles the decision bound: these seeds and trials cannot tell."
     )
+    projected = [projection_phrase(c) for c in unsure if c.get("seeds_to_decide")]
+    if projected:
+        said += (
+            " Projected from the spreads of these seeds, if the means stayed (a rough guide: "
+            'docs/experiments.md, "Verdicts"): ' + "; ".join(projected) + "."
+        )
+    return said
+
+
+def projection_phrase(comparison: dict) -> str:
+    """What `stats.seeds_to_decide` says of one inconclusive comparison, in words."""
+    p, name = comparison["seeds_to_decide"], f"{comparison['a']} vs {comparison['b']}"
+    trials = comparison["improvement"]["trials"]
+    if p["seeds"] is None:  # the between-trial spread alone keeps the interval across
+        return (
+            f"{name} would stay undecided with any number of seeds on these {trials} test "
+            f"trials (their spread alone leaves ±{p['trial_half_width']:.5f}; deciding needs "
+            f"±{p['needed_half_width']:.5f})"
+        )
+    count = f"more than {p['seeds']}" if p["more_than"] else f"about {p['seeds']}"
+    return f"{name} would need {count} seeds per config"

@@ -281,18 +281,25 @@ def comparison_result(comparison: dict, scores: dict) -> dict:
     b = cells(scores.get((comparison["b"], protocol), []), "model", metric)
     result = {**comparison, "eval": protocol}
     if not a or not b or aligned(a, b) is None:
-        return {**result, "verdict": "missing", "improvement": None}
+        return {**result, "verdict": "missing", "improvement": None, "seeds_to_decide": None}
     va, vb = aligned(a, b)
     higher = metric_registry.higher_is_better(metric)
     gain = stats.improvement(va, vb, higher_is_better=higher)
     margin = comparison.get("margin", stats.MARGIN) * abs(float(vb.mean()))
     verdict = stats.verdict(comparison["expect"], gain.low, gain.high, margin, gain.seeds)
+    projection = None
+    if verdict == "inconclusive" and gain.seeds >= stats.MIN_SEEDS and gain.trials >= 2:
+        sign = -1.0 if higher else 1.0  # seeds_to_decide takes lower-is-better scores
+        projection = stats.seeds_to_decide(
+            sign * va, sign * vb, comparison["expect"], margin
+        ).as_dict()
     return {
         **result,
         "improvement": gain.as_dict(),
         "relative": gain.mean / float(vb.mean()),
         "margin": margin,
         "verdict": verdict,
+        "seeds_to_decide": projection,
     }
 
 
