@@ -152,6 +152,7 @@ def test_wrong_types_say_what_was_expected(override, expected):
         ),
         (["model.cbam_min_hidden=0"], "model.cbam_min_hidden must be >= 1"),
         (["model.condition=none", "model.condition_next=true"], "model.condition_next=true needs"),
+        (["model.condition=none", "model.condition_change=true"], "condition_change=true needs"),
         (["model.condition=none", "model.condition_skip=true"], "model.condition_skip=true needs"),
     ],
 )
@@ -198,7 +199,7 @@ def test_marked_fields_decide_what_resume_may_change_and_what_compiles_alike():
     assert not {"train.learning_rate", "train.seed", "model.width"} & resumable
     new_fields = {"train.region_weight", "train.loss_region", "model.condition_next"}
     new_fields |= {"model.condition_skip", "model.cbam_min_hidden", "model.generated_image"}
-    new_fields |= {"model.contact_head", "train.contact_weight"}
+    new_fields |= {"model.contact_head", "train.contact_weight", "model.condition_change"}
     assert not new_fields & resumable
     base = load(CONFIGS / "quickstart.json")
     # bookkeeping and host-only fields share the compiled code; the others do not
@@ -213,6 +214,7 @@ def test_marked_fields_decide_what_resume_may_change_and_what_compiles_alike():
         "train.region_weight=1.0",
         "model.condition_next=true",
         "model.condition_skip=true",
+        "model.condition_change=true",
         "model.cbam_min_hidden=4",
         "model.generated_image=true",
         "model.contact_head=true",

@@ -87,7 +87,8 @@ class ModelConfig:
     `action_offset` = 1 feeds the action of the predicted frame t+1 at step t.
     `compute_dtype` is the dtype convolutions and matmuls compute in ("bfloat16" for mixed
     precision); parameters, optimiser state, loss and metrics stay float32.
-    `condition_next` also feeds the condition frame of the predicted step, `condition_skip`
+    `condition_next` also feeds the condition frame of the predicted step, `condition_change`
+    also feeds each condition frame's change since the window's first one, `condition_skip`
     adds the condition encoder's features to the mask decoder's skips, `cbam_min_hidden` is the
     least hidden width of CBAM's channel MLP, `generated_image` composites a decoded image as
     one more candidate (Finn et al.'s "from scratch" image), `contact_head` adds an auxiliary
@@ -116,6 +117,7 @@ class ModelConfig:
     cbam_reduction: int = 16
     cbam_min_hidden: int = 1
     condition_next: bool = False
+    condition_change: bool = False
     condition_skip: bool = False
     generated_image: bool = False
     contact_head: bool = False
@@ -265,7 +267,7 @@ def validate(config: Config) -> None:
     )
     _fail(m.cbam_reduction >= 1, "model.cbam_reduction must be >= 1")
     _fail(m.cbam_min_hidden >= 1, "model.cbam_min_hidden must be >= 1")
-    for field in ("condition_next", "condition_skip"):
+    for field in ("condition_next", "condition_change", "condition_skip"):
         _fail(
             not getattr(m, field) or m.condition != "none",
             f"model.{field}=true needs a condition sense: set model.condition to the other sense",

@@ -415,6 +415,19 @@ def test_the_train_batch_keeps_the_box_only_for_a_box_weighted_loss():
 
 
 @pytest.mark.parametrize("condition_next", [False, True])
+def test_condition_change_feeds_each_frames_change_since_the_windows_first(condition_next):
+    """`multistep.condition_steps` against the channels built by hand in numpy: step t reads
+    frame t (and t + 1), then the same frames minus frame 0."""
+    condition = np.random.default_rng(9).random((B, T, 4, 4, 3)).astype(np.float32)
+    config = tiny(condition_next=condition_next, condition_change=True)
+    got = np.asarray(multistep.condition_steps(config, jnp.asarray(condition)))
+    for t in range(T - 1):
+        fed = [condition[:, t]] + ([condition[:, t + 1]] if condition_next else [])
+        want = np.concatenate(fed + [frame - condition[:, 0] for frame in fed], axis=-1)
+        np.testing.assert_allclose(got[:, t], want, atol=1e-7, err_msg=f"step {t}")
+
+
+@pytest.mark.parametrize("condition_next", [False, True])
 def test_condition_next_feeds_the_predicted_steps_condition_frame(condition_next):
     """With `model.condition_next` the prediction of step t (frame t + 1) depends on the
     condition frames 0..t+1, without it on 0..t: perturbing condition frame k changes the
@@ -515,12 +528,16 @@ def shapes_of(config):
 
 
 def test_condition_fields_set_the_input_and_skip_channels():
-    """Width 0.25: the condition encoder reads 3 or 6 channels; the decoder's up2 / up3 read
+    """Width 0.25: the condition encoder reads 3 channels per fed frame (t, t + 1 with
+    `condition_next`) and as many again with `condition_change`; the decoder's up2 / up3 read
     the decoder's 16 / 8 channels plus the 8-channel target skip, plus 8 condition channels."""
-    for condition_next, condition_skip in itertools.product((False, True), repeat=2):
-        config = tiny(width=0.25, condition_next=condition_next, condition_skip=condition_skip)
+    for next_, change, condition_skip in itertools.product((False, True), repeat=3):
+        config = tiny(
+            width=0.25, condition_next=next_, condition_change=change, condition_skip=condition_skip
+        )
         shapes = shapes_of(config)
-        assert shapes["condition_encoder/enc0/kernel"] == (5, 5, 6 if condition_next else 3, 8)
+        channels = 3 * (2 if next_ else 1) * (2 if change else 1)
+        assert shapes["condition_encoder/enc0/kernel"] == (5, 5, channels, 8)
         extra = 8 if condition_skip else 0
         assert shapes["mask_decoder/up2/kernel"] == (3, 3, 16 + 8 + extra, 24)
         assert shapes["mask_decoder/up3/kernel"] == (3, 3, 8 + 8 + extra, 16)

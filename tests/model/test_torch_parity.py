@@ -358,7 +358,12 @@ CASES = [
         "tactile",
         True,
         "convlstm_cbam",
-        fields=(("condition_next", True), ("condition_skip", True), ("cbam_min_hidden", 4)),
+        fields=(
+            ("condition_next", True),
+            ("condition_change", True),
+            ("condition_skip", True),
+            ("cbam_min_hidden", 4),
+        ),
     ),
     Case(
         "tactile",

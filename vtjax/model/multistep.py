@@ -43,13 +43,18 @@ def model_inputs(config: Config, batch: dict):
 
 
 def condition_steps(config: Config, condition: jax.Array) -> jax.Array:
-    """The condition input of each step, `[B, T, H, W, 3]` -> `[B, T-1, H, W, 3]` (frame t at
-    step t), or with `model.condition_next` `[B, T-1, H, W, 6]` (frames t and t + 1 on
-    channels: the condition is ground truth at every step, so the predicted step's is known)."""
+    """The condition input of each step, `[B, T, H, W, 3]` -> `[B, T-1, H, W, 3C]` with C =
+    `predictor.condition_channels(model) / 3`: frame t at step t; with `model.condition_next`
+    also frame t + 1 (the condition is ground truth at every step, so the predicted step's is
+    known); with `model.condition_change` also each of those frames minus the window's first
+    (what changed since then, on channels after the frames)."""
     steps = condition.shape[1] - 1
+    frames = [condition[:, :steps]]
     if config.model.condition_next:
-        return jnp.concatenate([condition[:, :steps], condition[:, 1:]], axis=-1)
-    return condition[:, :steps]
+        frames.append(condition[:, 1:])
+    if config.model.condition_change:
+        frames += [frame - condition[:, :1] for frame in frames]
+    return jnp.concatenate(frames, axis=-1) if len(frames) > 1 else frames[0]
 
 
 def ground_truth_mask(

@@ -175,9 +175,10 @@ def num_masks(model) -> int:
 
 
 def condition_channels(model) -> int:
-    """Input channels of the condition encoder: the condition frame of step t, and with
-    `model.condition_next` also that of the predicted step t + 1."""
-    return 3 * (1 + model.condition_next)
+    """Input channels of the condition encoder: the condition frame of step t, with
+    `model.condition_next` also that of the predicted step t + 1, and with
+    `model.condition_change` each of them minus the window's first frame too."""
+    return 3 * (1 + model.condition_next) * (1 + model.condition_change)
 
 
 def _fusion_stages(model) -> tuple:
@@ -303,7 +304,8 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
     """One prediction step.
 
     frame `[B, H, W, 3]` (x_t), condition_frame `[B, H, W, 3]` or None (with
-    `model.condition_next` `[B, H, W, 6]`: the condition frames t and t + 1 on channels),
+    `model.condition_next` `[B, H, W, 6]`: the condition frames t and t + 1 on channels; see
+    `multistep.condition_steps` for every option),
     action `[B, A]` or None. `state` is `zero_state`'s structure, or None for the zero state
     of a sequence's first step: the ConvLSTM gates then skip the convolution of the zero
     hidden half (`layers.conv_lstm`), the same values.

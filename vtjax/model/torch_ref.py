@@ -309,6 +309,7 @@ class Predictor(nn.Module):
         m = config.model
         self.condition = m.condition
         self.condition_next = m.condition_next
+        self.condition_change = m.condition_change
         self.condition_skip = m.condition_skip
         self.use_action = m.use_action
         self.action_offset = m.action_offset
@@ -322,7 +323,8 @@ class Predictor(nn.Module):
         self.target_encoder = TargetEncoder(ch, eps)
         latent = ch(64)
         if m.condition != "none":
-            self.condition_encoder = ConditionEncoder(ch, eps, 3 * (1 + m.condition_next))
+            channels = 3 * (1 + m.condition_next) * (1 + m.condition_change)
+            self.condition_encoder = ConditionEncoder(ch, eps, channels)
             latent += ch(64)
         if m.fusion == "concat":
             self.fusion, fused = ConcatFusion(), latent
@@ -405,7 +407,8 @@ class Predictor(nn.Module):
 
         condition `[B, T, 3, H, W]` and actions `[B, T, A]` when the config uses them; the action
         fed at step t is that of frame t + `action_offset`, the condition that of frame t (and
-        of frame t + 1 with `condition_next`). `ground_truth_mask` `[T-1, B]` (bool)
+        of frame t + 1 with `condition_next`, and their changes since frame 0 with
+        `condition_change`). `ground_truth_mask` `[T-1, B]` (bool)
         says which samples get the ground-truth frame at each step, the others their previous
         prediction; by default all samples for t < `context_frames` and none afterwards. Pass a
         random subset after the context for Finn's scheduled sampling.
@@ -419,9 +422,10 @@ class Predictor(nn.Module):
             frame = torch.where(use_truth, frames[:, i], prediction)
             condition_frame = None
             if condition is not None:
-                condition_frame = condition[:, i]
-                if self.condition_next:
-                    condition_frame = torch.cat([condition_frame, condition[:, i + 1]], dim=1)
+                fed = [condition[:, i]] + ([condition[:, i + 1]] if self.condition_next else [])
+                if self.condition_change:
+                    fed += [fed_frame - condition[:, 0] for fed_frame in fed]
+                condition_frame = torch.cat(fed, dim=1)
             prediction, state, aux = self.step(
                 frame,
                 condition_frame,
