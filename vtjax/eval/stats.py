@@ -39,8 +39,8 @@ How many seeds would decide an inconclusive comparison (`seeds_to_decide`) is a 
 projection, not a test: it splits the paired difference's variance into a between-trial part,
 fixed by the N test trials, and a between-training part, which shrinks as 1/S, by the method of
 moments of a two-way (seed, trial) random-effects model, and asks for which S the normal
-interval's half-width would fall below the distance from the mean to the nearest bound that
-could decide it (`decision_distance`), if the mean stayed where it is. From two or three seeds
+interval's half-width would fall below the largest half-width at which an interval around the
+mean is decided (`decision_distance`), if the mean stayed where it is. From two or three seeds
 the between-training variance is itself uncertain by a factor of several, so the number is a
 guide to the order of magnitude; when the between-trial part alone keeps the interval across the
 bound, no number of seeds decides the comparison on these trials.
@@ -271,9 +271,8 @@ def seeds_to_decide(a, b, expect: str, margin: float, *, level: float = LEVEL) -
     room = (needed / z) ** 2 - trial_variance
     if room <= 0:
         return projection
-    count = max(
-        MIN_SEEDS, math.floor(seed_variance / room) + 1
-    )  # the first S with half_width < needed
+    # the first S with half_width(S) < needed
+    count = max(MIN_SEEDS, math.floor(seed_variance / room) + 1)
     if count > MAX_PROJECTED_SEEDS:
         return dataclasses.replace(projection, seeds=MAX_PROJECTED_SEEDS, more_than=True)
     return dataclasses.replace(projection, seeds=count)

@@ -204,7 +204,7 @@ def sentence(finding: dict) -> str:
     if projected:
         said += (
             " Projected from the spreads of these seeds, if the means stayed (a rough guide: "
-            'docs/experiments.md, "Verdicts"): ' + "; ".join(projected) + "."
+            'docs/experiments.md, "Statistics"): ' + "; ".join(projected) + "."
         )
     return said
 
