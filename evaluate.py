@@ -1,7 +1,7 @@
 """Evaluate a trained run, or predict a recorded trial without its future frames.
 
     python evaluate.py --workdir runs/quickstart [--split test] [--occlude] [--data PATH]
-                       [--no-attribution] [--explain]
+                       [--checkpoint latest] [--no-attribution] [--explain]
     python evaluate.py predict --workdir runs/quickstart --trial TRIAL_DIR --out OUT
 
 Besides the scores (`vtjax.eval.evaluation`), every evaluation writes attribution.json and prints
@@ -23,7 +23,7 @@ from vtjax.run import distributed
 
 
 def parse_evaluate(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description="Score the best checkpoint of a run.")
+    parser = argparse.ArgumentParser(description="Score a checkpoint of a run (the best one).")
     parser.add_argument("--workdir", required=True, help="run directory written by train.py")
     parser.add_argument("--split", choices=("train", "val", "test"), help="default: eval.split")
     parser.add_argument(
@@ -39,6 +39,12 @@ def parse_evaluate(argv: list[str]) -> argparse.Namespace:
         "--data",
         metavar="PATH",
         help="the run's dataset (the folder with dataset.json), when it moved since training",
+    )
+    parser.add_argument(
+        "--checkpoint",
+        choices=("best", "latest"),
+        help="best (the default: lowest validation MAE; the latest one when no best is intact) "
+        "or latest (the last step trained; writes WORKDIR/eval-latest/)",
     )
     parser.add_argument(
         "--no-attribution",
@@ -94,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
                 out=args.out,
                 data_root=args.data,
                 mesh=distributed.make_mesh(0),
+                checkpoint=args.checkpoint,
             )
             if "attribution" in report:
                 print(attribution.format_table(report["attribution"]))

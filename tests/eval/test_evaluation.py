@@ -139,12 +139,12 @@ def test_copy_last_frame_equals_an_independent_computation(evaluated, run_meta):
     np.testing.assert_allclose(copy["psnr"], np.mean(psnr, axis=0), rtol=1e-4)
 
 
-def direct_rollout(trained, meta: dict, zero_condition: bool = False):
-    """A direct rollout of the best checkpoint over every test window (the tactile condition
+def direct_rollout(trained, meta: dict, zero_condition: bool = False, kind: str = "best"):
+    """A direct rollout of the `kind` checkpoint over every test window (the tactile condition
     set to 0 if `zero_condition`): predictions `[windows, steps, H, W, 3]`, the vision windows
     `[windows, T, H, W, 3]` (float32, as the model reads them) and each window's trial name."""
-    params, config, _, kind = restore.restore_best(trained)
-    assert kind == "best"
+    params, config, _, restored = restore.restore_best(trained, kind=kind)
+    assert restored == kind
     stats = data.ActionStats.from_dict(meta["action_stats"])
     windows = list(split_windows(meta))
     length = config.data.seq_len
@@ -160,9 +160,9 @@ def direct_rollout(trained, meta: dict, zero_condition: bool = False):
     return prediction, vision, [t.name for t, _, _ in windows]
 
 
-def direct_mae(trained, meta: dict, zero_condition: bool = False):
+def direct_mae(trained, meta: dict, zero_condition: bool = False, kind: str = "best"):
     """MAE `[windows, steps]` of `direct_rollout`, and each window's trial name."""
-    prediction, vision, trials = direct_rollout(trained, meta, zero_condition)
+    prediction, vision, trials = direct_rollout(trained, meta, zero_condition, kind)
     return np.abs(prediction - vision[:, 1:]).mean(axis=(2, 3, 4)), trials
 
 
@@ -193,6 +193,21 @@ def test_model_scores_equal_a_direct_rollout_of_the_best_checkpoint(evaluated, t
     _, report = evaluated
     mae, _ = direct_mae(trained, run_meta)
     np.testing.assert_allclose(report["model"]["mae"], mae.mean(axis=0), rtol=1e-4)
+
+
+def test_the_latest_checkpoint_is_scored_into_its_own_folder(evaluated, trained, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    best_report = (run / "eval" / "metrics.json").read_bytes()
+    args = ["--workdir", str(run), "--checkpoint", "latest", "--no-attribution"]
+    assert load_cli("evaluate").main(args) == 0
+    report = json.loads((run / "eval-latest" / "metrics.json").read_text())
+    with checkpoint.Checkpoints(run) as checkpoints:
+        last, meta = checkpoints.steps("latest")[-1], checkpoints.meta("latest")
+    assert report["checkpoint"] == {"kind": "latest", "step": last}
+    mae, _ = direct_mae(run, meta, kind="latest")
+    np.testing.assert_allclose(report["model"]["mae"], mae.mean(axis=0), rtol=1e-4)
+    assert (run / "eval" / "metrics.json").read_bytes() == best_report  # the best's is kept
 
 
 def test_moving_region_mae_equals_a_direct_loop_over_the_same_windows(evaluated, trained, run_meta):

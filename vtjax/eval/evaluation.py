@@ -10,12 +10,13 @@ is scored with MAE, the moving-region MAE, SSIM and PSNR (`vtjax.metrics`), aver
 windows, and the per-step values are averaged again for the means; the baselines of
 `vtjax.eval.ablations` are scored on the same windows.
 
-`evaluate()` restores the best checkpoint of a run and, with the `Scores` evaluator, writes
-`DIR/eval/` (or `DIR/eval-<split>[-occluded]/`): metrics.json, per_step.csv, per_step.png,
-samples.png and one GIF per shown sample (`vtjax.eval.reports`), and TensorBoard events of the
-scores and samples under `DIR/tensorboard/` when `train.tensorboard` asks for them
-(`vtjax.eval.tensorboard`). On a device mesh (`vtjax.run.distributed`) every process of the
-run scores the windows together and process 0 alone writes and prints the report.
+`evaluate()` restores the best checkpoint of a run (or, asked for, the latest) and, with the
+`Scores` evaluator, writes `DIR/eval/` (or `DIR/eval-<split>[-occluded][-latest]/`):
+metrics.json, per_step.csv, per_step.png, samples.png and one GIF per shown sample
+(`vtjax.eval.reports`), and TensorBoard events of the scores and samples under
+`DIR/tensorboard/` when `train.tensorboard` asks for them (`vtjax.eval.tensorboard`). On a
+device mesh (`vtjax.run.distributed`) every process of the run scores the windows together
+and process 0 alone writes and prints the report.
 """
 
 from __future__ import annotations
@@ -50,23 +51,32 @@ def choose_samples(windows: np.ndarray, n: int) -> list[int]:
     return sorted(set(firsts))
 
 
-def output_dir(workdir: pathlib.Path, config: Config, split: str, occlude: bool) -> pathlib.Path:
-    """`DIR/eval/` for the run's own protocol; `DIR/eval-<split>[-occluded]/` when the split or
-    the occlusion differs from the run's config, so no variant overwrites another."""
+def output_dir(
+    workdir: pathlib.Path, config: Config, split: str, occlude: bool, checkpoint: str | None = None
+) -> pathlib.Path:
+    """`DIR/eval/` for the run's own protocol; `DIR/eval-<split>[-occluded][-latest]/` when the
+    split or the occlusion differs from the run's config or the latest checkpoint is asked for,
+    so no variant overwrites another."""
     suffix = f"-{split}" if split != config.eval.split else ""
     if occlude and not config.data.occlude:
         suffix += "-occluded"
+    if checkpoint == "latest":
+        suffix += "-latest"
     return workdir / f"eval{suffix}"
+
+
+CHECKPOINTS = (None, "best", "latest")
 
 
 @dataclasses.dataclass(frozen=True)
 class OpenedSplit:
-    """A run's best checkpoint with one split of its data, as an evaluation reads them."""
+    """A run's checkpoint (the best by default) with one split of its data, as an evaluation
+    reads them."""
 
     params: Any
     config: Config  # the trained config with the evaluation's occlusion
     meta: dict
-    kind: str  # "best", or "latest" when no best checkpoint is intact
+    kind: str  # "best"; "latest" when asked for or when no best checkpoint is intact
     split: str
     names: list[str]
     run_data: rundata.RunData
@@ -82,12 +92,17 @@ def open_split(
     out: str | pathlib.Path | None = None,
     data_root: str | pathlib.Path | None = None,
     mesh: Mesh | None = None,
+    checkpoint: str | None = None,
 ) -> OpenedSplit:
-    """Restores the best checkpoint (onto `mesh`, if given) and sets up the data of one split:
-    the run's own split and occlusion by default, the output folder `output_dir` picks (checked
-    writable by process 0), and `data_root` for a dataset that moved since training."""
+    """Restores a checkpoint (onto `mesh`, if given) and sets up the data of one split: the
+    run's own split and occlusion by default, the output folder `output_dir` picks (checked
+    writable by process 0), and `data_root` for a dataset that moved since training.
+    `checkpoint`: None for the best one (the latest when no best is intact), "best" or
+    "latest" (the last step trained) for only that kind."""
     workdir = pathlib.Path(workdir)
-    params, trained, meta, kind = restore.restore_best(workdir, mesh=mesh)
+    if checkpoint not in CHECKPOINTS:
+        raise ValueError(f"checkpoint={checkpoint!r}: choose one of {CHECKPOINTS}")
+    params, trained, meta, kind = restore.restore_best(workdir, kind=checkpoint, mesh=mesh)
     split = split or trained.eval.split
     occlude = trained.data.occlude if occlude is None else occlude
     config = config_lib.replace(trained, data={"occlude": occlude})
@@ -102,7 +117,7 @@ def open_split(
         moved_hint="If the dataset moved, pass its new folder: "
         f"python evaluate.py --workdir {workdir} --data PATH",
     )
-    destination = pathlib.Path(out or output_dir(workdir, trained, split, occlude))
+    destination = pathlib.Path(out or output_dir(workdir, trained, split, occlude, checkpoint))
     distributed.on_main(lambda: rundir.writable(destination, "--out"))
     return OpenedSplit(
         params, config, meta, kind, split, list(names), run_data, destination, workdir
@@ -181,16 +196,24 @@ def evaluate(
     out: str | pathlib.Path | None = None,
     data_root: str | pathlib.Path | None = None,
     mesh: Mesh | None = None,
+    checkpoint: str | None = None,
 ) -> dict[str, dict]:
-    """Evaluates the best checkpoint of a run on a split: opens the run once (`open_split`),
-    rolls out and scores every batch once per ablation that any of `evaluators` reads
+    """Evaluates a checkpoint of a run on a split: opens the run once (`open_split`; the best
+    checkpoint unless `checkpoint` says "latest"), rolls out and scores every batch once per
+    ablation that any of `evaluators` reads
     (`scores.score_split`), then runs each evaluator in order (the first may replace the
     evaluation folder; `Scores` does). `data_root` is where the run's dataset is now, when it
     moved since training. With a `mesh`, every process of the run must call this; the windows
     are scored through the mesh (None: on the default device). Returns `{evaluator name: its
     part}` (on every process)."""
     opened = open_split(
-        workdir, split=split, occlude=occlude, out=out, data_root=data_root, mesh=mesh
+        workdir,
+        split=split,
+        occlude=occlude,
+        out=out,
+        data_root=data_root,
+        mesh=mesh,
+        checkpoint=checkpoint,
     )
     config = opened.config
     made = [evaluator.from_config(config) for evaluator in evaluators]
