@@ -140,6 +140,9 @@ class TrainConfig:
     `contact_weight` scales the contact head's loss (`model.contact_head`) added to the MSE:
     0.01 puts a learnt head's cross-entropy (about 0.05) near the size of the frames' MSE
     (1e-4 to 1e-3), so that it shapes the shared encoders without outweighing the frames.
+    `freeze_condition_encoder` keeps the condition encoder at its initialisation (its updates
+    are zero), a departure from the paper for measuring whether the trained encoder's loss of
+    its input is what keeps a model from its other sense (docs/model.md, section 8).
     `tensorboard` writes TensorBoard event files beside metrics.jsonl
     (`vtjax.eval.tensorboard`): true, false, or "auto" (when tensorboardX is installed).
     """
@@ -155,6 +158,7 @@ class TrainConfig:
     region_weight: float = 0.0
     loss_region: str = "moving"
     contact_weight: float = 0.01
+    freeze_condition_encoder: bool = False
     log_every: int = _marked(10, BOOKKEEPING)
     eval_every: int = _marked(500, BOOKKEEPING)
     eval_batches: int = _marked(8, BOOKKEEPING)
@@ -340,6 +344,11 @@ def validate(config: Config) -> None:
     )
     _fail(t.region_weight >= 0, f"train.region_weight={t.region_weight}: must be >= 0")
     _fail(t.contact_weight >= 0, f"train.contact_weight={t.contact_weight}: must be >= 0")
+    _fail(
+        not t.freeze_condition_encoder or m.condition != "none",
+        "train.freeze_condition_encoder=true freezes the condition encoder, which a model with "
+        "model.condition='none' does not have: set model.condition or leave it false",
+    )
     _fail(
         t.loss_region in LOSS_REGIONS,
         f"train.loss_region={t.loss_region!r}: choose one of {LOSS_REGIONS}",

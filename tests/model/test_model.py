@@ -598,3 +598,39 @@ def test_contact_head_loss_adds_the_weighted_cross_entropy_and_squared_indentati
             bce = -y * np.log(s) - (1 - y) * np.log(1 - s)
             total += mse + weight * np.mean(bce + np.square(guess - indentation[:, t + 1]))
     np.testing.assert_allclose(float(value), total / (steps - 1), rtol=1e-5)
+
+
+def test_a_frozen_condition_encoder_keeps_its_initialisation_and_the_rest_trains_as_adam():
+    import optax
+
+    from vtjax.run import state as state_lib
+    from vtjax.run import train_step
+
+    config = C.replace(tiny(condition="tactile"), train={"freeze_condition_encoder": True})
+    state = state_lib.init_state(config)
+    before = jax.tree.map(np.asarray, state.params)
+    batch = make_batch()
+    # the oracle: one plain Adam step from the same parameters, on the loss's own gradient
+    grads = jax.grad(model.loss)(before, config, batch, context_frames=2)
+    adam = optax.adam(config.train.learning_rate)
+    updates, _ = adam.update(grads, adam.init(before), before)
+    expected = optax.apply_updates(before, updates)
+    after, _ = train_step.make_train_step(config)(state, batch)
+    for branch in before:
+        for got, old, want in zip(
+            jax.tree.leaves(after.params[branch]),
+            jax.tree.leaves(before[branch]),
+            jax.tree.leaves(expected[branch]),
+            strict=True,
+        ):
+            if branch == "condition_encoder":
+                np.testing.assert_array_equal(got, old)
+            else:  # Adam's first step is about lr * sign(g): where g is near its epsilon, the
+                # jitted and the eager gradient's rounding shows, within 1 % of lr
+                np.testing.assert_allclose(
+                    got, want, rtol=0, atol=0.01 * config.train.learning_rate
+                )
+    moved = jax.tree.map(lambda w, o: np.abs(w - o).max(), expected, before)
+    assert max(jax.tree.leaves(moved["condition_encoder"])) > 0  # plain Adam would move it
+    with pytest.raises(C.ConfigError, match="freeze_condition_encoder"):
+        C.replace(tiny(condition="none"), train={"freeze_condition_encoder": True})

@@ -26,9 +26,23 @@ class TrainState:
     rng: jax.Array
 
 
+FROZEN = "condition_encoder"  # the params branch that train.freeze_condition_encoder freezes
+
+
 def optimizer(config: Config) -> optax.GradientTransformation:
-    """Adam with a constant learning rate (the paper uses 1e-3)."""
-    return optax.adam(config.train.learning_rate)
+    """Adam with a constant learning rate (the paper uses 1e-3); with
+    `train.freeze_condition_encoder`, zero updates for the condition encoder's parameters."""
+    adam = optax.adam(config.train.learning_rate)
+    if not config.train.freeze_condition_encoder:
+        return adam
+
+    def labels(params):
+        return {
+            branch: jax.tree.map(lambda _, b=branch: FROZEN if b == FROZEN else "adam", tree)
+            for branch, tree in params.items()
+        }
+
+    return optax.multi_transform({"adam": adam, FROZEN: optax.set_to_zero()}, labels)
 
 
 def init_state(config: Config, params: Any = None, step: int = 0) -> TrainState:
