@@ -600,37 +600,34 @@ def test_contact_head_loss_adds_the_weighted_cross_entropy_and_squared_indentati
     np.testing.assert_allclose(float(value), total / (steps - 1), rtol=1e-5)
 
 
-def test_a_frozen_condition_encoder_keeps_its_initialisation_and_the_rest_trains_as_adam():
+def test_a_frozen_condition_encoder_gets_no_update_and_the_rest_gets_adams():
     import optax
 
     from vtjax.run import state as state_lib
-    from vtjax.run import train_step
 
     config = C.replace(tiny(condition="tactile"), train={"freeze_condition_encoder": True})
-    state = state_lib.init_state(config)
-    before = jax.tree.map(np.asarray, state.params)
-    batch = make_batch()
-    # the oracle: one plain Adam step from the same parameters, on the loss's own gradient
-    grads = jax.grad(model.loss)(before, config, batch, context_frames=2)
+    # the model's parameter tree, filled with numpy draws: the optimizer reads only the shapes
+    shapes = jax.eval_shape(lambda key: model.init_params(config, key), jax.random.key(0))
+    rng = np.random.default_rng(0)
+    params, grads = (
+        jax.tree.map(lambda x: rng.standard_normal(x.shape).astype(np.float32), shapes)
+        for _ in range(2)
+    )
+    frozen = state_lib.optimizer(config)  # what the train step and init_state use
     adam = optax.adam(config.train.learning_rate)
-    updates, _ = adam.update(grads, adam.init(before), before)
-    expected = optax.apply_updates(before, updates)
-    after, _ = train_step.make_train_step(config)(state, batch)
-    for branch in before:
-        for got, old, want in zip(
-            jax.tree.leaves(after.params[branch]),
-            jax.tree.leaves(before[branch]),
-            jax.tree.leaves(expected[branch]),
-            strict=True,
-        ):
-            if branch == "condition_encoder":
-                np.testing.assert_array_equal(got, old)
-            else:  # Adam's first step is about lr * sign(g): where g is near its epsilon, the
-                # jitted and the eager gradient's rounding shows, within 1 % of lr
-                np.testing.assert_allclose(
-                    got, want, rtol=0, atol=0.01 * config.train.learning_rate
-                )
-    moved = jax.tree.map(lambda w, o: np.abs(w - o).max(), expected, before)
-    assert max(jax.tree.leaves(moved["condition_encoder"])) > 0  # plain Adam would move it
+    opt_state, plain_state = frozen.init(params), adam.init(params)
+    frozen_update, adam_update = jax.jit(frozen.update), jax.jit(adam.update)
+    for _ in range(3):  # Adam's moments build up over steps; the frozen branch must stay at 0
+        updates, opt_state = frozen_update(grads, opt_state, params)
+        expected, plain_state = adam_update(grads, plain_state, params)
+        for branch in params:
+            for got, want in zip(
+                jax.tree.leaves(updates[branch]), jax.tree.leaves(expected[branch]), strict=True
+            ):
+                if branch == "condition_encoder":
+                    np.testing.assert_array_equal(got, np.zeros_like(want))
+                    assert np.abs(want).max() > 0  # plain Adam would move it
+                else:
+                    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9)
     with pytest.raises(C.ConfigError, match="freeze_condition_encoder"):
         C.replace(tiny(condition="none"), train={"freeze_condition_encoder": True})
