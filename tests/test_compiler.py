@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -107,6 +108,13 @@ def test_cache_off_and_user_choice(tmp_path):
     assert chosen["cache"] == str(mine) and any(mine.iterdir())
 
 
+def instructions(hlo: str) -> str:
+    """The instruction lines of an HLO module's text without their metadata: the text also
+    names the source files, whose paths (a random temporary folder) may contain any word."""
+    lines = [line for line in hlo.splitlines() if " = " in line]
+    return "\n".join(re.sub(r", metadata=\{[^}]*\}", "", line) for line in lines)
+
+
 def test_options_reach_the_compiled_program():
     """With vtjax's options, a ConvLSTM-sized convolution compiles as XLA's own (Eigen)
     convolution; with JAX's defaults this jaxlib hands it to a YNNPACK fusion instead."""
@@ -116,8 +124,8 @@ def test_options_reach_the_compiled_program():
         dimensions = ("NHWC", "HWIO", "NHWC")
         return jax.lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=dimensions)
 
-    ours = compiler.jit(conv).lower(x, w).compile().as_text()
-    default = jax.jit(conv).lower(x, w).compile().as_text()
+    ours = instructions(compiler.jit(conv).lower(x, w).compile().as_text())
+    default = instructions(jax.jit(conv).lower(x, w).compile().as_text())
     assert compiler.describe()["compiler_options"] == compiler.OPTIONS
     assert "kind=kCustom" in default and "ynn" in default.lower()
     assert "convolution(" in ours and "kind=kCustom" not in ours and "ynn" not in ours.lower()
