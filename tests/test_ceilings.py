@@ -172,22 +172,23 @@ def roll_out_root(tmp_path_factory):
 
 
 def test_ceilings_score_the_windows_evaluation_selects(roll_out_root):
-    # data.windows=before_separation keeps the windows that start in contact and contain the
-    # separation: their count per trial from state.csv, and copy-last-frame on exactly those.
+    # data.windows=before_separation with the control's data.change_within=2 keeps the windows
+    # that start in contact and separate by their third frame: their count per trial from
+    # state.csv, and copy-last-frame on exactly those.
     seq = 6
     config = config_lib.load(
         "configs/control_touch_vision_tactile_action",
         ["data.image_size=16", f"data.seq_len={seq}", "data.split_ratio=[1,0,3]"],
     )
     report = ceilings.ceilings(config, root=roll_out_root, samples=2, keep=1, progress=False)
-    assert report["selection"] == "before_separation"
+    assert (report["selection"], report["change_within"]) == ("before_separation", 2)
     for i, name in enumerate(report["trials"]):
         with open(roll_out_root / name / "state.csv", encoding="utf-8") as f:
             contact = [round(float(row["contact"])) for row in csv.DictReader(f)]
         starts = [
             s
             for s in range(len(contact) - seq + 1)
-            if contact[s] == 1 and 0 in contact[s + 1 : s + seq]
+            if contact[s] == 1 and 0 in contact[s + 1 : s + 3]
         ]
         assert report["windows"][i] == len(starts)
         vision = np.stack(

@@ -154,6 +154,11 @@ def test_wrong_types_say_what_was_expected(override, expected):
         (["model.condition=none", "model.condition_next=true"], "model.condition_next=true needs"),
         (["model.condition=none", "model.condition_change=true"], "condition_change=true needs"),
         (["model.condition=none", "model.condition_skip=true"], "model.condition_skip=true needs"),
+        (["data.change_within=2"], "data.change_within=2 needs data.windows=before_contact"),
+        (
+            ["data.windows=before_separation", "data.change_within=15"],
+            r"data.change_within=15: must be in 0..data.seq_len-1 \(14\)",
+        ),
     ],
 )
 def test_invalid_combinations_are_explained(overrides, expected):

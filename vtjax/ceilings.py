@@ -21,8 +21,8 @@ limits: docs/experiments.md, "Information ceilings". Recorded data has no ceilin
 `ceilings(config)` writes nothing; the CLI writes `ceilings.json`, whose `variants` have the
 `per_trial` layout of `attribution.json`:
 
-    {"split", "trials": [name], "windows": [per trial], "stride", "selection", "steps",
-     "context_frames", "target", "condition", "samples", "keep", "seed", "dataset",
+    {"split", "trials": [name], "windows": [per trial], "stride", "selection", "change_within",
+     "steps", "context_frames", "target", "condition", "samples", "keep", "seed", "dataset",
      "variants": {oracle: {score: {"per_trial_step", "per_trial", "mean"}}},
      "gaps": {gap: {score: {"mean", "low", "high", "seeds", "trials"}}},
      "ess": {oracle: mean effective sample size}, "definitions": {...}}
@@ -518,7 +518,9 @@ def ceilings(
     for i, name in enumerate(names):
         trial = run_data.dataset.trials[name]
         truth = trial_world(trial, gen_seed)
-        starts = tuple(data_lib.select_starts(trial, d.seq_len, d.stride, d.windows))
+        starts = tuple(
+            data_lib.select_starts(trial, d.seq_len, d.stride, d.windows, d.change_within)
+        )
         if not starts:  # data.windows keeps none of this trial's windows: evaluation skips it
             continue
         recorded = getattr(trial, target)
@@ -570,6 +572,7 @@ def ceilings(
         "windows": [windows.get(i, 0) for i in range(len(names))],
         "stride": d.stride,
         "selection": d.windows,
+        "change_within": d.change_within,
         "steps": d.seq_len - 1,
         "context_frames": context,
         "target": target,

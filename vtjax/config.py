@@ -56,8 +56,10 @@ class DataConfig:
     actions: "pose" (the paper's end-effector pose) or "displacement" (its change since the
     previous frame; docs/model.md says why). `windows` = "before_contact" keeps only the
     windows whose first frame has no contact and which contain a contact onset (state.csv's
-    `contact` column); `synthetic_framing` is the built-in data's camera framing
-    (docs/data-format.md, section 5).
+    `contact` column), "before_separation" those that start in contact and contain a loss of
+    it; `change_within` > 0 keeps of those only the windows whose change comes within their
+    first `change_within` frames after the first (0: anywhere); `synthetic_framing` is the
+    built-in data's camera framing (docs/data-format.md, section 5).
     """
 
     root: str = _marked("", HOST)
@@ -71,6 +73,7 @@ class DataConfig:
     occlusion_box: tuple[float, ...] = ()
     action_form: str = _marked("pose", HOST)
     windows: str = _marked("all", HOST)
+    change_within: int = _marked(0, HOST)
     prefetch: int = _marked(2, BOOKKEEPING)
     synthetic_dir: str = _marked("data/synthetic", HOST)
     synthetic_trials: int = _marked(60, HOST)
@@ -327,6 +330,16 @@ def validate(config: Config) -> None:
     _fail(
         d.windows in WINDOW_SELECTIONS,
         f"data.windows={d.windows!r}: choose one of {WINDOW_SELECTIONS}",
+    )
+    _fail(
+        0 <= d.change_within < d.seq_len,
+        f"data.change_within={d.change_within}: must be in 0..data.seq_len-1 ({d.seq_len - 1})",
+    )
+    _fail(
+        d.change_within == 0 or d.windows != "all",
+        f"data.change_within={d.change_within} needs data.windows=before_contact or "
+        "before_separation (it places their contact change); set data.change_within=0 for "
+        "data.windows=all",
     )
     _fail(t.steps >= 0, "train.steps must be >= 0")
     _fail(t.batch_size >= 1, "train.batch_size must be >= 1")

@@ -288,24 +288,30 @@ def test_window_selection_keeps_windows_where_contact_changes(tmp_path, objects)
     ds = data.load_dataset(root, image_size=16, min_frames=SEQ)
     stats = data.action_stats(ds, ds.names)
     windows = "before_contact" if objects == "approach" else "before_separation"
-    kept, total = 0, 0
+    kept, total, early = 0, 0, 0
     for name, contact in contact_columns(root).items():
-        expected = []
+        expected, expected_early = [], []
         for start in range(len(contact) - SEQ + 1):
             window = contact[start : start + SEQ]
             changes = [(window[k - 1], window[k]) for k in range(1, SEQ)]
-            if windows == "before_contact" and window[0] == 0 and (0, 1) in changes:
+            change = (0, 1) if windows == "before_contact" else (1, 0)
+            if window[0] == change[0] and change in changes:
                 expected.append(start)
-            if windows == "before_separation" and window[0] == 1 and (1, 0) in changes:
-                expected.append(start)
+                # change_within=2: the change reaches frame 1 or 2 of the window
+                if change in changes[:2]:
+                    expected_early.append(start)
         assert data.select_starts(ds.trials[name], SEQ, 1, windows) == expected
+        assert data.select_starts(ds.trials[name], SEQ, 1, windows, 2) == expected_early
         kept, total = kept + len(expected), total + len(contact) - SEQ + 1
-    assert 0 < kept < total  # the scenes make such windows, and not only those
+        early += len(expected_early)
+    assert 0 < early < kept < total  # the scenes make such windows, and not only those
     it = make(ds, ds.names, stats, windows=windows, shuffle=False, drop_remainder=False)
     assert it.num_windows == kept
     for batch in it:
         for trial, start in zip(batch["trial"], batch["start"], strict=True):
             assert start in data.select_starts(ds.trials[it.trial_names[trial]], SEQ, 1, windows)
+    it = make(ds, ds.names, stats, windows=windows, change_within=2, shuffle=False)
+    assert it.num_windows == early
 
 
 def without_column(ds, root: pathlib.Path, column: str) -> data.Dataset:

@@ -146,17 +146,25 @@ def window_starts(n_frames: int, seq_len: int, stride: int = 1) -> list[int]:
 WINDOW_SELECTIONS = ("all", "before_contact", "before_separation")
 
 
-def select_starts(trial: Trial, seq_len: int, stride: int = 1, windows: str = "all") -> list[int]:
+def select_starts(
+    trial: Trial, seq_len: int, stride: int = 1, windows: str = "all", change_within: int = 0
+) -> list[int]:
     """First frames of the windows of `trial` that `windows` keeps.
 
     "all": every window (`window_starts`). "before_contact": only windows whose first frame has
     no contact and that contain a contact onset; "before_separation": only windows whose first
     frame is in contact and that contain a loss of contact. Both read state.csv's `contact`
     column (1 in contact): the windows where one sense, early in the window, tells the other
-    what comes (docs/data-format.md section 4).
+    what comes (docs/data-format.md section 4). ``change_within`` > 0 keeps of those only the
+    windows whose contact change comes within their first ``change_within`` frames after the
+    first one, so that most of the window follows it; 0 allows it anywhere in the window.
     """
     if windows not in WINDOW_SELECTIONS:
         raise ValueError(f"windows={windows!r}: choose one of {WINDOW_SELECTIONS}")
+    if not 0 <= change_within < seq_len:
+        raise ValueError(f"change_within={change_within}: must be in 0..{seq_len - 1}")
+    if change_within and windows == "all":
+        raise ValueError("change_within needs windows='before_contact' or 'before_separation'")
     starts = window_starts(trial.n_frames, seq_len, stride)
     if windows == "all":
         return starts
@@ -168,8 +176,11 @@ def select_starts(trial: Trial, seq_len: int, stride: int = 1, windows: str = "a
         )
     touching = np.nan_to_num(np.asarray(trial.state["contact"], dtype=np.float64)) > 0.5
     onset = windows == "before_contact"  # the contact state the kept windows change to
+    reach = change_within or seq_len - 1  # frames after the first in which the change must come
     return [
-        s for s in starts if touching[s] != onset and (touching[s + 1 : s + seq_len] == onset).any()
+        s
+        for s in starts
+        if touching[s] != onset and (touching[s + 1 : s + 1 + reach] == onset).any()
     ]
 
 
@@ -239,7 +250,7 @@ class WindowIterator:
     they see exactly the batches of a one-process run (a smaller last batch may leave a process
     fewer rows, or none).
 
-    ``windows`` picks the windows of each trial (`select_starts`: "all" or "before_contact").
+    ``windows`` and ``change_within`` pick the windows of each trial (`select_starts`).
 
     ``get_state()`` returns {"epoch", "position"} of the next global batch to be consumed; after
     ``set_state`` the iterator yields exactly what an uninterrupted one would, on any number of
@@ -262,6 +273,7 @@ class WindowIterator:
         occlusion=None,
         prefetch: int = 2,
         windows: str = "all",
+        change_within: int = 0,
         process_index: int = 0,
         process_count: int = 1,
         contact_state: bool = False,
@@ -301,7 +313,7 @@ class WindowIterator:
             [
                 (i, s)
                 for i, t in enumerate(self.trials)
-                for s in select_starts(t, seq_len, stride, windows)
+                for s in select_starts(t, seq_len, stride, windows, change_within)
             ],
             dtype=np.int64,
         ).reshape(-1, 2)

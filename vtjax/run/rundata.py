@@ -102,7 +102,9 @@ def _iterator(config: Config, run_data: RunData, split_name: str, **kwargs) -> d
     names = run_data.splits[split_name]
     d = config.data
     starts = [
-        data.select_starts(run_data.dataset.trials[n], d.seq_len, d.stride, d.windows)
+        data.select_starts(
+            run_data.dataset.trials[n], d.seq_len, d.stride, d.windows, d.change_within
+        )
         for n in names
     ]
     windows = sum(map(len, starts))
@@ -111,7 +113,7 @@ def _iterator(config: Config, run_data: RunData, split_name: str, **kwargs) -> d
         raise data.DataError(
             f"{key}={kwargs['batch_size']}: the {split_name} split has only {windows} windows "
             f"({len(names)} trials, data.seq_len={d.seq_len}, data.stride={d.stride}, "
-            f"data.windows={d.windows}); lower "
+            f"data.windows={d.windows}, data.change_within={d.change_within}); lower "
             f"{key} to at most {windows}, or lower data.stride or data.seq_len for more windows"
         )
     try:
@@ -124,6 +126,7 @@ def _iterator(config: Config, run_data: RunData, split_name: str, **kwargs) -> d
             occlusion=occlusion_setting(config),
             prefetch=d.prefetch,
             windows=d.windows,
+            change_within=d.change_within,
             **kwargs,
         )
     except ValueError as err:
