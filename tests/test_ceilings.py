@@ -182,6 +182,7 @@ def test_ceilings_score_the_windows_evaluation_selects(roll_out_root):
     )
     report = ceilings.ceilings(config, root=roll_out_root, samples=2, keep=1, progress=False)
     assert (report["selection"], report["change_within"]) == ("before_separation", 2)
+    assert sum(report["windows"]) > 0  # the trials have such windows: the checks below bite
     for i, name in enumerate(report["trials"]):
         with open(roll_out_root / name / "state.csv", encoding="utf-8") as f:
             contact = [round(float(row["contact"])) for row in csv.DictReader(f)]
