@@ -91,7 +91,10 @@ class ModelConfig:
     `compute_dtype` is the dtype convolutions and matmuls compute in ("bfloat16" for mixed
     precision); parameters, optimiser state, loss and metrics stay float32.
     `condition_next` also feeds the condition frame of the predicted step, `condition_change`
-    also feeds each condition frame's change since the window's first one, `condition_skip`
+    also feeds each condition frame's change since the window's first one, `condition_range`
+    also feeds each pixel's range over the window's condition frames so far, `condition_pool`
+    appends the condition latent's spatial mean and max to the action at the bottleneck,
+    `condition_skip`
     adds the condition encoder's features to the mask decoder's skips, `cbam_min_hidden` is the
     least hidden width of CBAM's channel MLP, `generated_image` composites a decoded image as
     one more candidate (Finn et al.'s "from scratch" image), `contact_head` adds an auxiliary
@@ -121,6 +124,8 @@ class ModelConfig:
     cbam_min_hidden: int = 1
     condition_next: bool = False
     condition_change: bool = False
+    condition_range: bool = False
+    condition_pool: bool = False
     condition_skip: bool = False
     generated_image: bool = False
     contact_head: bool = False
@@ -274,7 +279,13 @@ def validate(config: Config) -> None:
     )
     _fail(m.cbam_reduction >= 1, "model.cbam_reduction must be >= 1")
     _fail(m.cbam_min_hidden >= 1, "model.cbam_min_hidden must be >= 1")
-    for field in ("condition_next", "condition_change", "condition_skip"):
+    for field in (
+        "condition_next",
+        "condition_change",
+        "condition_range",
+        "condition_pool",
+        "condition_skip",
+    ):
         _fail(
             not getattr(m, field) or m.condition != "none",
             f"model.{field}=true needs a condition sense: set model.condition to the other sense",

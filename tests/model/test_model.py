@@ -428,6 +428,28 @@ def test_condition_change_feeds_each_frames_change_since_the_windows_first(condi
 
 
 @pytest.mark.parametrize("condition_next", [False, True])
+def test_condition_range_holds_each_pixels_range_so_far(condition_next):
+    """`model.condition_range` against a direct loop: after the frames, step t reads each
+    pixel's max minus min over condition frames 0..t (0..t+1 with `condition_next`), so a
+    pulse that ends stays in the range at every later step."""
+    condition = np.zeros((B, T, 4, 4, 3), np.float32)
+    condition[:, 1, 2, 1] = 0.5  # an imprint on frame 1 only, then the gel is blank again
+    condition += np.random.default_rng(10).random(condition.shape).astype(np.float32) * 0.01
+    config = tiny(condition_next=condition_next, condition_range=True)
+    got = np.asarray(multistep.condition_steps(config, jnp.asarray(condition)))
+    assert got.shape[-1] == predictor.condition_channels(config.model)
+    for t in range(T - 1):
+        newest = t + condition_next
+        want = np.zeros((B, 4, 4, 3), np.float32)
+        for b, y, x, c in np.ndindex(want.shape):
+            values = [condition[b, s, y, x, c] for s in range(newest + 1)]
+            want[b, y, x, c] = max(values) - min(values)
+        np.testing.assert_allclose(got[:, t, ..., -3:], want, atol=1e-7, err_msg=f"step {t}")
+        held = got[:, t, 2, 1, -3:]
+        assert np.all(held > 0.45) if newest >= 1 else np.all(held < 0.02), f"step {t}"
+
+
+@pytest.mark.parametrize("condition_next", [False, True])
 def test_condition_next_feeds_the_predicted_steps_condition_frame(condition_next):
     """With `model.condition_next` the prediction of step t (frame t + 1) depends on the
     condition frames 0..t+1, without it on 0..t: perturbing condition frame k changes the
@@ -480,6 +502,28 @@ def test_condition_skip_reaches_the_mask_decoder_when_the_fusion_path_is_cut():
     assert norms[False, "whole"] > 0 and norms[True, "whole"] > 0  # the fusion path's gradient
     assert norms[False, "cut"] == 0  # the cut removes it
     assert norms[True, "cut"] > 0  # the skip carries one of its own
+
+
+def test_condition_pool_reaches_the_bottleneck_when_the_fusion_path_is_cut():
+    """With `fusion="concat"` and the bottleneck's weights on the condition latent zeroed, the
+    fused features carry nothing of the condition: the gradient reaching the condition
+    encoder's first conv is then zero without `model.condition_pool` and nonzero with it (its
+    latent's spatial mean and max join the action's inputs to the bottleneck)."""
+    batch = make_batch(5, steps=2)
+    norms = {}
+    for pool in (False, True):
+        config = tiny(condition_pool=pool, width=0.25, fusion="concat")
+        params = model.init_params(config, jax.random.key(6))
+        latent = predictor.scaled(predictor.LATENT_CHANNELS, 0.25)
+        kernel = params["bottleneck"]["kernel"]
+        assert kernel.shape[2] == 2 * latent + config.model.action_dim + 2 * latent * pool
+        cut = {**params["bottleneck"], "kernel": kernel.at[:, :, latent : 2 * latent].set(0.0)}
+        for name, p in (("whole", params), ("cut", {**params, "bottleneck": cut})):
+            grads = one_step_loss_grad(config, p, batch)
+            norms[pool, name] = float(jnp.abs(grads["condition_encoder"]["enc0"]["kernel"]).max())
+    assert norms[False, "whole"] > 0 and norms[True, "whole"] > 0
+    assert norms[False, "cut"] == 0  # the cut removes the fused path
+    assert norms[True, "cut"] > 0  # the pooled vector carries a path of its own
 
 
 def test_generated_image_paints_what_no_kernel_can_move_from_the_previous_frame():

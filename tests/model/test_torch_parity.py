@@ -361,6 +361,8 @@ CASES = [
         fields=(
             ("condition_next", True),
             ("condition_change", True),
+            ("condition_range", True),
+            ("condition_pool", True),
             ("condition_skip", True),
             ("cbam_min_hidden", 4),
         ),

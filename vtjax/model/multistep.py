@@ -47,13 +47,24 @@ def condition_steps(config: Config, condition: jax.Array) -> jax.Array:
     `predictor.condition_channels(model) / 3`: frame t at step t; with `model.condition_next`
     also frame t + 1 (the condition is ground truth at every step, so the predicted step's is
     known); with `model.condition_change` also each of those frames minus the window's first
-    (what changed since then, on channels after the frames)."""
+    (what changed since then, on channels after the frames); with `model.condition_range` last
+    each pixel's range, max minus min, over the window's condition frames up to the newest fed
+    one (t, or t + 1 with `condition_next`): what the sense has felt so far, held after it
+    ends, such as an imprint after the release (docs/model.md, section 8)."""
+    model = config.model
     steps = condition.shape[1] - 1
     frames = [condition[:, :steps]]
-    if config.model.condition_next:
+    if model.condition_next:
         frames.append(condition[:, 1:])
-    if config.model.condition_change:
+    if model.condition_change:
         frames += [frame - condition[:, :1] for frame in frames]
+    if model.condition_range:
+        # an associative scan, not lax.cummax: XLA lowers that to a T-wide reduce-window, which
+        # it spends seconds constant-folding when the condition is constant (zeroed)
+        newest = slice(model.condition_next, model.condition_next + steps)
+        held_max = lax.associative_scan(jnp.maximum, condition, axis=1)[:, newest]
+        held_min = lax.associative_scan(jnp.minimum, condition, axis=1)[:, newest]
+        frames.append(held_max - held_min)
     return jnp.concatenate(frames, axis=-1) if len(frames) > 1 else frames[0]
 
 

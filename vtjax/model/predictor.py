@@ -22,7 +22,9 @@ Sizes for an H x W input (the paper: 256 x 256); every channel count is multipli
 
 Off by default (docs/model.md, section 8): `model.condition_next` also feeds the condition frame
 t + 1 (6 input channels), `model.condition_skip` adds the condition encoder's enc0 and enc1 to
-the decoder's skips, `model.cbam_min_hidden` floors CBAM's hidden width, and
+the decoder's skips, `model.condition_range` also feeds each pixel's range over the
+condition frames so far, `model.condition_pool` appends the condition latent's spatial mean and
+max to the action at the bottleneck, `model.cbam_min_hidden` floors CBAM's hidden width, and
 `model.generated_image` adds Finn et al.'s "from scratch" image (conv1x1 -> 3 of the decoder's
 last features, sigmoid) as one more composited candidate with its own mask N + 1, so the model
 can paint what no kernel can move from x_t (a contact that appears on a flat gel), and
@@ -177,8 +179,11 @@ def num_masks(model) -> int:
 def condition_channels(model) -> int:
     """Input channels of the condition encoder: the condition frame of step t, with
     `model.condition_next` also that of the predicted step t + 1, and with
-    `model.condition_change` each of them minus the window's first frame too."""
-    return 3 * (1 + model.condition_next) * (1 + model.condition_change)
+    `model.condition_change` each of them minus the window's first frame too, and with
+    `model.condition_range` the range of each pixel over the frames so far
+    (`multistep.condition_steps`)."""
+    fed = (1 + model.condition_next) * (1 + model.condition_change)
+    return 3 * (fed + model.condition_range)
 
 
 def _fusion_stages(model) -> tuple:
@@ -232,6 +237,7 @@ def init_params(config: Config, key: jax.Array) -> dict:
             min_hidden=model.cbam_min_hidden,
         )
     bottleneck_in = fused_channels(model) + (model.action_dim if model.use_action else 0)
+    bottleneck_in += 2 * latent * model.condition_pool
     params["bottleneck"] = layers.init_conv(keys["bottleneck"], 1, bottleneck_in, latent)
     n_taps = model.num_kernels * model.kernel_size**2
     params["cdna_kernels"] = layers.init_dense(keys["kernels"], (size // 8) ** 2 * latent, n_taps)
@@ -346,6 +352,8 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
             algorithm,
         )
         fused = jnp.concatenate([target_latent, condition_latent], axis=-1)
+        if model.condition_pool:  # beside the action, past the fusion (docs/model.md, section 8)
+            bypass = [jnp.mean(condition_latent, (1, 2)), jnp.max(condition_latent, (1, 2))]
         if model.condition_skip:
             skips = {
                 name: jnp.concatenate([skips[name], condition_skips[name]], axis=-1)
@@ -366,9 +374,11 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
             algorithm,
         )
         fused, attention = layers.cbam(params["fusion"]["cbam"], fused, dtype, return_gates=True)
-    if model.use_action:
+    vectors = ([action] if model.use_action else []) + (bypass if model.condition_pool else [])
+    if vectors:
         b, h, w, _ = fused.shape
-        tiled = jnp.broadcast_to(action[:, None, None, :], (b, h, w, action.shape[-1]))
+        vector = jnp.concatenate(vectors, axis=-1).astype(fused.dtype)
+        tiled = jnp.broadcast_to(vector[:, None, None, :], (b, h, w, vector.shape[-1]))
         fused = jnp.concatenate([fused, tiled], axis=-1)
     latent = jax.nn.relu(layers.conv(params["bottleneck"], fused, dtype=dtype))
 

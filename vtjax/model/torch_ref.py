@@ -310,6 +310,8 @@ class Predictor(nn.Module):
         self.condition = m.condition
         self.condition_next = m.condition_next
         self.condition_change = m.condition_change
+        self.condition_range = m.condition_range
+        self.condition_pool = m.condition_pool
         self.condition_skip = m.condition_skip
         self.use_action = m.use_action
         self.action_offset = m.action_offset
@@ -323,7 +325,7 @@ class Predictor(nn.Module):
         self.target_encoder = TargetEncoder(ch, eps)
         latent = ch(64)
         if m.condition != "none":
-            channels = 3 * (1 + m.condition_next) * (1 + m.condition_change)
+            channels = 3 * ((1 + m.condition_next) * (1 + m.condition_change) + m.condition_range)
             self.condition_encoder = ConditionEncoder(ch, eps, channels)
             latent += ch(64)
         if m.fusion == "concat":
@@ -335,7 +337,8 @@ class Predictor(nn.Module):
                 latent, ch(128), m.fusion_lstm_layers, m.cbam_reduction, eps, m.cbam_min_hidden
             )
             fused = ch(128)
-        self.bottleneck = nn.Conv2d(fused + (m.action_dim if m.use_action else 0), ch(64), 1)
+        vector = (m.action_dim if m.use_action else 0) + 2 * ch(64) * m.condition_pool
+        self.bottleneck = nn.Conv2d(fused + vector, ch(64), 1)
         side = config.data.image_size // 8
         self.cdna_fc = nn.Linear(ch(64) * side * side, m.num_kernels * m.kernel_size**2)
         self.mask_decoder = MaskDecoder(
@@ -361,21 +364,23 @@ class Predictor(nn.Module):
         "kernels" `[B, N, k, k]`, "latent" f_c `[B, 64w, H/8, W/8]`}, with `contact_head` also
         "contact" `[B, 2]` (contact logit, indentation in mm); state None starts a sequence.
         """
-        state, new_state = state or {}, {}
+        state, new_state, vectors = state or {}, {}, [action] if self.use_action else []
         z, skips, new_state["target"] = self.target_encoder(frame, state.get("target"))
         if self.condition != "none":
             c, condition_skips, new_state["condition"] = self.condition_encoder(
                 condition_frame, state.get("condition")
             )
             z = torch.cat([z, c], dim=1)
+            if self.condition_pool:
+                vectors += [c.mean(dim=(2, 3)), c.amax(dim=(2, 3))]
             if self.condition_skip:
                 skips = tuple(
                     torch.cat(pair, dim=1) for pair in zip(skips, condition_skips, strict=True)
                 )
         z, new_state["fusion"] = self.fusion(z, state.get("fusion"))
-        if self.use_action:
-            tiled = action[:, :, None, None].expand(-1, -1, *z.shape[-2:])
-            z = torch.cat([z, tiled], dim=1)
+        if vectors:
+            vector = torch.cat(vectors, dim=1)
+            z = torch.cat([z, vector[:, :, None, None].expand(-1, -1, *z.shape[-2:])], dim=1)
         latent = F.relu(self.bottleneck(z))
 
         k = self.kernel_size
@@ -408,7 +413,8 @@ class Predictor(nn.Module):
         condition `[B, T, 3, H, W]` and actions `[B, T, A]` when the config uses them; the action
         fed at step t is that of frame t + `action_offset`, the condition that of frame t (and
         of frame t + 1 with `condition_next`, and their changes since frame 0 with
-        `condition_change`). `ground_truth_mask` `[T-1, B]` (bool)
+        `condition_change`, and each pixel's range over frames 0 to the newest fed one with
+        `condition_range`). `ground_truth_mask` `[T-1, B]` (bool)
         says which samples get the ground-truth frame at each step, the others their previous
         prediction; by default all samples for t < `context_frames` and none afterwards. Pass a
         random subset after the context for Finn's scheduled sampling.
@@ -425,6 +431,9 @@ class Predictor(nn.Module):
                 fed = [condition[:, i]] + ([condition[:, i + 1]] if self.condition_next else [])
                 if self.condition_change:
                     fed += [fed_frame - condition[:, 0] for fed_frame in fed]
+                if self.condition_range:
+                    so_far = condition[:, : i + 2 if self.condition_next else i + 1]
+                    fed.append(so_far.amax(dim=1) - so_far.amin(dim=1))
                 condition_frame = torch.cat(fed, dim=1)
             prediction, state, aux = self.step(
                 frame,

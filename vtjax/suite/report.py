@@ -126,7 +126,13 @@ def group_table(suite: dict, group: str, scores: dict) -> dict:
 
 
 # Model fields that say how the condition sense is fed; a config without one has them off.
-CONDITION_FEEDS = ("condition_next", "condition_change", "condition_skip")
+CONDITION_FEEDS = (
+    "condition_next",
+    "condition_change",
+    "condition_range",
+    "condition_pool",
+    "condition_skip",
+)
 
 
 def one_input_apart(a: Config, b: Config) -> tuple[str, Config, Config] | None:
