@@ -163,12 +163,27 @@ class _DrainingLoop(asyncio.SelectorEventLoop):
     loop is closed" with a traceback, well after the failure was handled (a damaged step
     skipped for the one before). Waiting here for them (failures included) costs no more than
     what TensorStore does anyway; cancelling them would not help, since TensorStore calls back
-    regardless."""
+    regardless. A task that failed after the first failure has its exception marked as read at
+    the close as well: Orbax's gather reads it in a done-callback that a stopping loop may never
+    run, and Python then logs "Task exception was never retrieved" with a traceback."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._created: list[asyncio.Task] = []
+
+    def create_task(self, coro, **kwargs) -> asyncio.Task:
+        task = super().create_task(coro, **kwargs)
+        self._created.append(task)
+        return task
 
     def close(self) -> None:
         pending = [task for task in asyncio.all_tasks(self) if not task.done()]
         if pending and not self.is_running() and not self.is_closed():
             self.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
+        for task in self._created:
+            if task.done() and not task.cancelled():
+                task.exception()  # reported by the caller already; marks it as read
+        self._created.clear()
         super().close()
 
     def call_soon_threadsafe(self, callback, *args, context=None):
