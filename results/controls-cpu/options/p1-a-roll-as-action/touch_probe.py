@@ -44,6 +44,12 @@ def leave_one_trial_out_r2(x: np.ndarray, lam: float) -> float:
     return 1 - residual / ((target - target.mean()) ** 2).sum()
 
 
+# each frame standardised over (H, W, C), as the encoders' LayerNorms do
+standardised = (raw - raw.mean(1, keepdims=True)) / raw.std(1, keepdims=True)
 for lam in (1.0, 10.0, 100.0, 1000.0):
     r2_raw, r2_diff = leave_one_trial_out_r2(raw, lam), leave_one_trial_out_r2(diff, lam)
-    print(f"ridge {lam:g}: leave-one-trial-out R^2 raw {r2_raw:.3f}, minus reference {r2_diff:.3f}")
+    r2_standardised = leave_one_trial_out_r2(standardised, lam)
+    print(
+        f"ridge {lam:g}: leave-one-trial-out R^2 raw {r2_raw:.3f}, minus reference "
+        f"{r2_diff:.3f}, standardised per frame {r2_standardised:.3f}"
+    )
