@@ -269,6 +269,23 @@ def test_roll_out_balls_separate_after_the_push_and_roll_by_their_a_roll():
         assert rolled[0] > rolled[1] + 0.01  # the hidden deceleration sets the roll-out (m)
 
 
+def test_a_pushed_balls_depth_follows_its_scenes_law_of_a_roll():
+    # At constant speed the finger holds the ball at its rest indentation: the median over the
+    # frames in contact (the acceleration frame and the release aside).
+    laws = {
+        "roll_out": lambda a: 0.25 + 0.3 * np.log(a / 0.02),  # version 4: log, as a_roll's prior
+        "push": lambda a: 0.25 + 1.2 * a,  # the push scenes keep version 3's linear law
+    }
+    for variant, law in laws.items():
+        for a_roll in (0.02, 0.126, 0.5):
+            override = {"object": {"a_roll": a_roll}}
+            _, sim, _, _ = synth.simulate_trial(
+                1, "ball_medium", "x", 1, 40, variant=variant, overrides=override
+            )
+            depth_mm = np.median(sim["pen"][sim["contact"]])
+            assert abs(depth_mm - law(a_roll)) < 1e-3, (variant, a_roll, depth_mm)
+
+
 def test_render_trial_reproduces_generate_trial_and_renders_noise_free_without_streams():
     # With the trial's own streams render_trial is generate_trial's renderer; without them no
     # pixel noise (vision = generate_trial with the camera's noise 0) and no LED flicker (the

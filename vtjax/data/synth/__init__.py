@@ -24,8 +24,10 @@ from . import physics, tactile, vision
 
 GENERATOR = "vtjax-synth"
 # 2: per-frame noise scaled to the output size. 3: the camera framed on each trial's interaction
-# (framing "wide" draws and renders exactly version 2), the positive-control scenes.
-GENERATOR_VERSION = 3
+# (framing "wide" draws and renders exactly version 2), the positive-control scenes. 4: the
+# roll_out control's indentation is logarithmic in a_roll (physics.rest_indentation_mm); every
+# other scene gives version 3's files.
+GENERATOR_VERSION = 4
 # Object mixes: the paper's subset (screws), balls only, and its full 250-trial set; then the two
 # positive controls (docs/data-format.md section 5.3), scenes of their own.
 OBJECT_MIXES = {

@@ -27,6 +27,7 @@ FOCAL_PX = 600.0  # the webcam's focal length on its 640 x 480 sensor
 FRAME_SHARE = 0.85  # the planned interaction fills this share of the frame (framing "interaction")
 FRAMED_TRAVEL_MAX = 0.045  # m: planned travel cap of framed pushes, so that they stay zoomed in
 ROLL_OUT_A_ROLL = (0.02, 0.8)  # m/s^2, log-uniform: the roll_out scene's hidden deceleration
+ROLL_OUT_DEPTH_MM = (0.25, 0.3)  # roll_out's rest indentation: 0.25 + 0.3 ln(a_roll / 0.02) mm
 ROLL_OUT_ALLOWANCE = 0.06  # m framed ahead of the roll_out push for the ball rolling on
 APPROACH_GAP_MM = (4.0, 30.0)  # the approach scene's gap ahead of the gel
 WORKSPACE_X = (0.37, 0.63)  # what the side camera sees well along x
@@ -224,7 +225,7 @@ def vary_roll_out(rng, obj: dict, motion: dict, contact: dict, framing: str) -> 
     from a start delay of 0-14 frames, and the finger stopping hard 4-7 frames later in every
     trial. The ball separates and rolls out a distance that its rolling deceleration a_roll sets:
     drawn log-uniformly and independently of everything vision and action show, and felt during
-    the push as the gel's indentation (0.25 + 1.2 a_roll mm)."""
+    the push as the gel's indentation (`rest_indentation_mm`)."""
     if obj["kind"] != "ball":
         raise ValueError("the roll_out scene pushes balls: use a ball kind")
     contact["gap_mm"] = uniform(rng, 0.0, 3.0)
@@ -416,6 +417,19 @@ def contact_noise(params: dict, frames: int, fps: float, rng: np.random.Generato
     return jitter, drift
 
 
+def rest_indentation_mm(a_roll: float, variant: str) -> float:
+    """The gel's indentation (mm) under a ball pushed at constant speed, its rolling deceleration
+    a_roll (m/s^2) felt as depth. The push scenes keep version 3's linear law, 0.25 + 1.2 a_roll.
+    The roll_out control (version 4) is logarithmic, 0.25 + 0.3 ln(a_roll / 0.02): a_roll is
+    log-uniform there and equal ratios of it change the roll-out alike, so every ratio is felt as
+    the same step of depth; the linear law put half the prior within 0.13 mm of depth
+    (docs/data-format.md section 5.3)."""
+    if variant == "roll_out":
+        base, per_log = ROLL_OUT_DEPTH_MM
+        return base + per_log * math.log(a_roll / ROLL_OUT_A_ROLL[0])
+    return 0.25 + 1.2 * a_roll
+
+
 class Push:
     """The object's state against the gel while the finger moves along n (`simulate`'s contact
     model): its centre's distance w_obj (m) from the gel face's start, speed v_o, the contact
@@ -426,7 +440,8 @@ class Push:
         self.obj = obj
         self.is_ball = obj["kind"] == "ball"
         if self.is_ball:
-            self.decel, self.d0 = obj["a_roll"], 0.25 + 1.2 * obj["a_roll"]
+            self.decel = obj["a_roll"]
+            self.d0 = rest_indentation_mm(obj["a_roll"], params.get("variant", "push"))
         else:
             rolling = obj["mode"] == "roll"
             self.decel = (0.15 if rolling else 1.0) * obj["mu"] * 9.81
