@@ -4,7 +4,8 @@ prior's median), so that the condition path gets a clean per-trial value, or wit
 TOUCH_HELD_IMPRINT=1 by the trial's own frame of deepest indentation on every frame (the real
 imprint, never released); TOUCH_GAIN=G scales every frame's difference from the trial's
 no-contact reference frame by G (the imprint G times deeper in contrast, the gel the same) and
-keeps the trial's own frames:
+keeps the trial's own frames; TOUCH_MINUS_REF=G shows 128 + G times each frame's difference
+from that reference, the imprint alone on a flat grey (the usual DIGIT preprocessing):
 
 - TOUCH_HALF=1: only the left half shows the level, the right half stays 128 (a contrast,
   which the encoders' LayerNorms keep); without it the whole frame is flat (which they remove);
@@ -37,11 +38,17 @@ def with_a_roll_image(*args, **kwargs):
             scaled = reference + gain * (trial.tactile.astype(np.float32) - reference)
             trial = dataclasses.replace(trial, tactile=np.clip(scaled, 0, 255).astype(np.uint8))
             ds.trials[name] = trial
+        minus_ref = float(os.environ.get("TOUCH_MINUS_REF", "0"))
+        if minus_ref:
+            reference = trial.tactile_ref.astype(np.float32)
+            contrast = 128 + minus_ref * (trial.tactile.astype(np.float32) - reference)
+            trial = dataclasses.replace(trial, tactile=np.clip(contrast, 0, 255).astype(np.uint8))
+            ds.trials[name] = trial
         if os.environ.get("TOUCH_HELD_IMPRINT"):
             deepest = int(np.argmax(np.asarray(trial.state["indentation_mm"])))
             held = np.broadcast_to(trial.tactile[deepest], trial.tactile.shape).copy()
             ds.trials[name] = dataclasses.replace(trial, tactile=held)
-        if gain != 1 or os.environ.get("TOUCH_HELD_IMPRINT"):
+        if gain != 1 or minus_ref or os.environ.get("TOUCH_HELD_IMPRINT"):
             continue  # the trial's own frames, not a grey level
         a_roll = float(trial.meta["params"]["object"]["a_roll"])
         level = np.full(trial.n_frames, 128 + 40 * math.log(a_roll / 0.126), np.float32)
