@@ -94,13 +94,12 @@ class ModelConfig:
     also feeds each condition frame's change since the window's first one, `condition_range`
     also feeds each pixel's range over the window's condition frames so far, `condition_pool`
     appends the condition latent's spatial mean and max to the action at the bottleneck,
-    `condition_skip`
-    adds the condition encoder's features to the mask decoder's skips, `cbam_min_hidden` is the
-    least hidden width of CBAM's channel MLP, `generated_image` composites a decoded image as
-    one more candidate (Finn et al.'s "from scratch" image), `contact_head` adds an auxiliary
-    head on the fused latent that predicts the predicted frame's contact and indentation (a
-    departure from the paper, trained with `train.contact_weight`); their defaults are the
-    paper's model (docs/model.md, section 8).
+    `condition_skip` adds the condition encoder's features to the mask decoder's skips,
+    `cbam_min_hidden` is the least hidden width of CBAM's channel MLP, `generated_image`
+    composites a decoded image as one more candidate (Finn et al.'s "from scratch" image),
+    `contact_head` adds an auxiliary head on the fused latent that predicts the predicted
+    frame's contact and indentation (a departure from the paper, trained with
+    `train.contact_weight`); their defaults are the paper's model (docs/model.md, section 8).
     `conv_algorithm` is how the stride-1 3x3 and 5x5 convolutions (the ConvLSTM gates) run:
     "direct", "winograd" (F(4x4, r x r) minimal filtering, fewer multiplies, more rounding) or
     "auto" (Winograd where it measured faster; docs/speed.md).
