@@ -155,6 +155,10 @@ def test_wrong_types_say_what_was_expected(override, expected):
         (["model.condition=none", "model.condition_change=true"], "condition_change=true needs"),
         (["model.condition=none", "model.condition_range=true"], "condition_range=true needs"),
         (["model.condition=none", "model.condition_pool=true"], "condition_pool=true needs"),
+        (
+            ["model.target=tactile", "model.condition=vision", "model.condition_imprint=true"],
+            "condition_imprint=true reads",
+        ),
         (["model.condition=none", "model.condition_skip=true"], "model.condition_skip=true needs"),
         (["data.change_within=2"], "data.change_within=2 needs data.windows=before_contact"),
         (
@@ -207,7 +211,7 @@ def test_marked_fields_decide_what_resume_may_change_and_what_compiles_alike():
     new_fields = {"train.region_weight", "train.loss_region", "model.condition_next"}
     new_fields |= {"model.condition_skip", "model.cbam_min_hidden", "model.generated_image"}
     new_fields |= {"model.contact_head", "train.contact_weight", "model.condition_change"}
-    new_fields |= {"model.condition_range", "model.condition_pool"}
+    new_fields |= {"model.condition_range", "model.condition_pool", "model.condition_imprint"}
     assert not new_fields & resumable
     base = load(CONFIGS / "quickstart.json")
     # bookkeeping and host-only fields share the compiled code; the others do not
@@ -225,6 +229,7 @@ def test_marked_fields_decide_what_resume_may_change_and_what_compiles_alike():
         "model.condition_change=true",
         "model.condition_range=true",
         "model.condition_pool=true",
+        "model.condition_imprint=true",
         "model.cbam_min_hidden=4",
         "model.generated_image=true",
         "model.contact_head=true",

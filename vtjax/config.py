@@ -94,6 +94,8 @@ class ModelConfig:
     also feeds each condition frame's change since the window's first one, `condition_range`
     also feeds each pixel's range over the window's condition frames so far, `condition_pool`
     appends the condition latent's spatial mean and max to the action at the bottleneck,
+    `condition_imprint` appends the tactile imprint's depth now and deepest so far (two numbers
+    from each tactile frame minus the trial's no-contact reference) to the action there,
     `condition_skip` adds the condition encoder's features to the mask decoder's skips,
     `cbam_min_hidden` is the least hidden width of CBAM's channel MLP, `generated_image`
     composites a decoded image as one more candidate (Finn et al.'s "from scratch" image),
@@ -125,6 +127,7 @@ class ModelConfig:
     condition_change: bool = False
     condition_range: bool = False
     condition_pool: bool = False
+    condition_imprint: bool = False
     condition_skip: bool = False
     generated_image: bool = False
     contact_head: bool = False
@@ -283,12 +286,18 @@ def validate(config: Config) -> None:
         "condition_change",
         "condition_range",
         "condition_pool",
+        "condition_imprint",
         "condition_skip",
     ):
         _fail(
             not getattr(m, field) or m.condition != "none",
             f"model.{field}=true needs a condition sense: set model.condition to the other sense",
         )
+    _fail(
+        not m.condition_imprint or m.condition in ("tactile", "none"),
+        "model.condition_imprint=true reads tactile frames against the no-contact reference: "
+        "set model.condition='tactile' or leave it false",
+    )
     _fail(m.layer_norm_epsilon > 0, "model.layer_norm_epsilon must be > 0")
     _fail(
         m.compute_dtype in COMPUTE_DTYPES,

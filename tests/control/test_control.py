@@ -297,6 +297,50 @@ def test_the_vmapped_score_equals_a_loop_over_candidates(model_run):
         np.testing.assert_allclose(probs[-1], prob, atol=1e-5)
 
 
+def test_a_model_reading_the_imprint_plans_against_the_worlds_reference(tmp_path):
+    """With `model.condition_imprint` the planner's window carries the world's no-contact
+    tactile frame: `plan_rollout` equals the rollout of that window built by hand, and
+    another reference changes the prediction."""
+    run = untrained_run(tmp_path / "run", condition="tactile", condition_imprint=True)
+    model = foresight.open_model(run)
+    world = world_lib.PushWorld("ball", size=SIZE, frames=40, noise=False)
+    first = world.reset(0, 0)
+    second, _, _ = world.step(world_lib.push_displacement(world, 3.0))
+    context = foresight.as_context([first, second], world.tactile_ref)
+    np.testing.assert_allclose(context["tactile_ref"] * 255, world.tactile_ref, atol=1e-4)
+    plan = np.full((H, 2), 0.002, np.float32)
+    stats, c = model.stats, model.context_frames
+    with jax.disable_jit():
+        got = [
+            foresight.plan_rollout(
+                model.params,
+                model.config,
+                stats.form,
+                stats.mean,
+                stats.std,
+                {**context, "tactile_ref": reference},
+                plan,
+            )[0]
+            for reference in (context["tactile_ref"], 1.0 - context["tactile_ref"])
+        ]
+        steps = np.concatenate([plan, np.zeros((H, 4), np.float32)], axis=1)
+        poses = np.concatenate([context["pose"], context["pose"][-1] + np.cumsum(steps, 0)])
+        features = (np.concatenate([np.zeros((1, 6)), np.diff(poses, axis=0)]) - stats.mean) / (
+            stats.std
+        )
+        batch = {
+            "vision": np.concatenate([context["vision"], np.zeros((H, SIZE, SIZE, 3))])[None],
+            "tactile": np.concatenate(
+                [context["tactile"], np.repeat(context["tactile"][-1:], H, axis=0)]
+            )[None],
+            "action": features[None].astype(np.float32),
+            "tactile_ref": context["tactile_ref"][None],
+        }
+        want = multistep.rollout(model.params, model.config, batch, context_frames=c)
+    np.testing.assert_allclose(got[0], want[0, c - 1 :], atol=1e-5)
+    assert float(np.abs(got[0] - got[1]).max()) > 1e-6
+
+
 def test_cem_with_the_true_world_beats_random_actions():
     # Screws stop within millimetres once released, so a 15 mm goal is reachable in 6 frames.
     task = benchmark.Task("screw", SIZE, steps=6, goal_mm=15.0, seed=0)

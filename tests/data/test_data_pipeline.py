@@ -351,6 +351,21 @@ def test_contact_state_holds_each_window_frames_contact_and_indentation(ds, spli
     assert "contact_state" not in next(iter(make(ds, splits["train"], stats, prefetch=0)))
 
 
+def test_tactile_ref_holds_each_windows_trial_reference_png(ds, splits, stats):
+    """`tactile_ref=True` (`model.condition_imprint`) adds each window's trial's no-contact
+    tactile frame, as decoded from its tactile_ref.png, in [0, 1]."""
+    import cv2
+
+    it = make(ds, splits["train"], stats, tactile_ref=True, prefetch=0)
+    batch = next(iter(it))
+    assert batch["tactile_ref"].shape == (4, SIZE, SIZE, 3)
+    for b in range(4):
+        name = it.trial_names[batch["trial"][b]]
+        png = cv2.imread(str(ds.root / name / "tactile_ref.png"))[..., ::-1]
+        np.testing.assert_allclose(batch["tactile_ref"][b], png / 255.0, atol=1e-6)
+    assert "tactile_ref" not in next(iter(make(ds, splits["train"], stats, prefetch=0)))
+
+
 def test_contact_state_without_the_columns_names_the_file_and_the_fix(tmp_path, ds):
     root = tmp_path / "recorded"
     recorded = without_column(ds, root, "indentation_mm")

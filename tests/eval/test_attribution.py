@@ -1,6 +1,8 @@
 """Attribution: a model blind to its condition shows no difference when the condition is removed;
 one that sees it does; per-trial aggregation against a direct loop."""
 
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -104,3 +106,54 @@ def test_per_trial_sums_equal_a_direct_loop():
         assert out["mae_moving"]["per_trial"][t] == (
             pytest.approx(np.mean(moving)) if moving else None
         )
+
+
+def test_another_trials_touch_comes_with_its_own_reference_for_the_imprint():
+    """With `model.condition_imprint` the imprint is read against the no-contact reference, and
+    another trial's tactile frames are read against that trial's reference: handed the window's
+    own frames and reference as "another trial's", condition_other_trial equals the model;
+    with the frames and a different reference it does not. `other_trial_condition` takes both
+    from trial (i + 1) mod N."""
+    cfg = config.replace(tiny_config(), model={"condition_imprint": True})
+    params = model.init_params(cfg, jax.random.key(0))
+    data = batch(3)
+    reference = jnp.asarray(np.random.default_rng(4).random((2, 16, 16, 3)), jnp.float32)
+    data["tactile_ref"] = reference
+    for other_reference, same in ((reference, True), (1.0 - reference, False)):
+        window = {
+            **data,
+            ablations.OTHER_CONDITION: data["tactile"],
+            ablations.OTHER_REFERENCE: other_reference,
+        }
+        by_ablation, _ = scores.batch_scores(
+            params,
+            window,
+            jax.random.key(1),
+            config=cfg,
+            context_frames=1,
+            ablations=("model", "condition_other_trial"),
+        )
+        gap = np.abs(
+            np.asarray(by_ablation["condition_other_trial"]["mae"])
+            - np.asarray(by_ablation["model"]["mae"])
+        ).max()
+        assert (gap == 0) if same else (gap > 1e-6)
+    rng = np.random.default_rng(5)
+    trials = [
+        types.SimpleNamespace(
+            tactile=rng.integers(0, 256, (7, 16, 16, 3), np.uint8),
+            tactile_ref=rng.integers(0, 256, (16, 16, 3), np.uint8),
+        )
+        for _ in range(3)
+    ]
+    picked = {"trial": np.array([0, 2]), "start": np.array([1, 2])}
+    other = ablations.other_trial_condition(trials, cfg, picked)
+    for row, (i, start) in enumerate(((1, 1), (0, 2))):
+        np.testing.assert_array_equal(
+            other[ablations.OTHER_CONDITION][row] * 255, trials[i].tactile[start : start + 5]
+        )
+        np.testing.assert_array_equal(
+            other[ablations.OTHER_REFERENCE][row] * 255, trials[i].tactile_ref
+        )
+    without = ablations.other_trial_condition(trials, tiny_config(), picked)
+    assert ablations.OTHER_REFERENCE not in without

@@ -449,3 +449,41 @@ def test_a_full_disk_leaves_the_previous_report_whole(trained, small_disk, capsy
     assert "Traceback" not in err
     assert sorted(p.name for p in small_disk.iterdir()) == before  # nothing half-written left
     assert (small_disk / "metrics.json").read_text() == previous
+
+
+def test_predict_feeds_an_imprint_model_the_trials_tactile_reference(run_meta, tmp_path):
+    """`evaluate.py predict` with a `model.condition_imprint` run: the prediction equals the
+    rollout of the trial's window built by hand with its tactile_ref.png, and another
+    reference changes it."""
+    from vtjax.control import foresight
+
+    config = config_lib.load(
+        pathlib.Path(__file__).resolve().parents[2] / "configs" / "quickstart.json",
+        ["model.width=0.125", "model.condition=tactile", "model.condition_imprint=true"],
+    )
+    run = foresight.write_untrained_run(tmp_path / "run", config)
+    name = run_meta["splits"]["test"][0]
+    source = pathlib.Path(run_meta["data_root"])
+    got = forecast.predict(run, source / name, tmp_path / "out", steps=3)
+    trial = data.load_dataset(source, config.data.image_size).trials[name]
+    # write_untrained_run's neutral statistics: mean 0, scale 1 mm of displacement
+    stats = data.ActionStats(
+        np.zeros(6, np.float32), np.full(6, 1e-3, np.float32), (), "displacement"
+    )
+    c = config.eval.context_frames
+    batch = {
+        "vision": np.concatenate(
+            [trial.vision[:c] / 255.0, np.zeros((3, *trial.vision.shape[1:]))]
+        )[None].astype(np.float32),
+        "tactile": (trial.tactile[: c + 3] / 255.0)[None].astype(np.float32),
+        "action": data.normalize_actions(trial.actions[: c + 3], stats)[None],
+        "tactile_ref": (trial.tactile_ref / 255.0)[None].astype(np.float32),
+    }
+    params = restore.restore_best(run)[0]
+    with jax.disable_jit():
+        want = model.rollout(params, config, batch, context_frames=c)
+        other = model.rollout(
+            params, config, {**batch, "tactile_ref": 1.0 - batch["tactile_ref"]}, context_frames=c
+        )
+    np.testing.assert_allclose(got, np.clip(np.asarray(want[0, c - 1 :]), 0, 1), atol=1e-5)
+    assert float(np.abs(np.asarray(other - want)).max()) > 1e-6

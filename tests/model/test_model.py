@@ -450,6 +450,57 @@ def test_condition_range_holds_each_pixels_range_so_far(condition_next):
 
 
 @pytest.mark.parametrize("condition_next", [False, True])
+def test_imprint_steps_are_the_rms_from_the_reference_now_and_deepest_so_far(condition_next):
+    """`model.condition_imprint` against a direct loop: step t reads the newest fed frame's
+    (t, or t + 1 with `condition_next`) root-mean-square difference from the trial's reference
+    over pixels and channels, in units of 0.02, and the largest of those over frames
+    0..newest, so an imprint that ends is still held at every later step."""
+    rng = np.random.default_rng(11)
+    reference = rng.random((B, 4, 4, 3)).astype(np.float32)
+    condition = np.repeat(reference[:, None], T, axis=1)
+    condition[:, 1, 1:3, 1:3] += 0.3  # an imprint on frame 1 only
+    condition[:, 2, 1:3, 1:3] += 0.1  # a shallower one on frame 2
+    condition += rng.normal(0, 0.005, condition.shape).astype(np.float32)
+    config = tiny(condition_next=condition_next, condition_imprint=True)
+    got = np.asarray(multistep.imprint_steps(config, jnp.asarray(condition), reference))
+    assert got.shape == (B, T - 1, 2)
+    for b, t in np.ndindex(B, T - 1):
+        depths = []
+        for s in range(t + condition_next + 1):
+            squares = [
+                (condition[b, s, y, x, c] - reference[b, y, x, c]) ** 2
+                for y, x, c in np.ndindex(4, 4, 3)
+            ]
+            depths.append(np.sqrt(sum(squares) / len(squares)) / 0.02)
+        np.testing.assert_allclose(got[b, t], [depths[-1], max(depths)], rtol=1e-5)
+    # the imprint of frame 1 (RMS 0.3 over a quarter of the pixels: 7.5 units) is held
+    held = got[:, 1 - condition_next :, 1]
+    np.testing.assert_allclose(held, 7.5, rtol=0.05)
+
+
+def test_condition_imprint_reads_the_reference_and_reaches_the_prediction():
+    """The imprint joins the bottleneck's input (2 more input channels), so the prediction
+    depends on the tactile reference with `model.condition_imprint` and not without it (the
+    frames themselves unchanged)."""
+    batch = make_batch(7, steps=3)
+    reference = jnp.asarray(np.random.default_rng(8).random((B, SIZE, SIZE, 3)), jnp.float32)
+    changed = {}
+    for imprint in (False, True):
+        config = tiny(condition_imprint=imprint)
+        params = model.init_params(config, jax.random.key(9))
+        inputs = predictor.fused_channels(config.model) + 6 + (2 if imprint else 0)
+        assert params["bottleneck"]["kernel"].shape[2] == inputs
+        with jax.disable_jit():
+            outs = [
+                model.rollout(params, config, {**batch, "tactile_ref": r}, context_frames=1)
+                for r in (reference, 1.0 - reference)
+            ]
+        changed[imprint] = float(jnp.abs(outs[0] - outs[1]).max())
+    assert changed[False] == 0.0
+    assert changed[True] > 1e-6
+
+
+@pytest.mark.parametrize("condition_next", [False, True])
 def test_condition_next_feeds_the_predicted_steps_condition_frame(condition_next):
     """With `model.condition_next` the prediction of step t (frame t + 1) depends on the
     condition frames 0..t+1, without it on 0..t: perturbing condition frame k changes the

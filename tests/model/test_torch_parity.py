@@ -57,7 +57,8 @@ def normal(rng, *shape, scale=1.0):
 def make_batch(seed=0, size=SIZE):
     rng = np.random.default_rng(seed)
     frames = {k: rng.random((B, T, size, size, 3), np.float32) for k in ("vision", "tactile")}
-    return {**frames, "action": normal(rng, B, T, 6)}
+    reference = rng.random((B, size, size, 3), np.float32)  # read by model.condition_imprint
+    return {**frames, "action": normal(rng, B, T, 6), "tactile_ref": reference}
 
 
 def random_weights(config, seed=0):
@@ -363,6 +364,7 @@ CASES = [
             ("condition_change", True),
             ("condition_range", True),
             ("condition_pool", True),
+            ("condition_imprint", True),
             ("condition_skip", True),
             ("cbam_min_hidden", 4),
         ),

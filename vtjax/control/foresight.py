@@ -117,7 +117,8 @@ def action_features(poses: jax.Array, form: str, mean, std) -> jax.Array:
 def plan_rollout(params, config: Config, form: str, mean, std, context: dict, plan: jax.Array):
     """One candidate: predicted frames `[H, S, S, 3]`, kernels `[H, k, k, N]` and masks
     `[H, S, S, N + 1]` of the H planned steps from `context` (vision and tactile `[C, S, S, 3]`
-    in [0, 1], pose `[C, 6]`) under plan `[H, 2]` (m per step in x, y)."""
+    in [0, 1], pose `[C, 6]`, and for `model.condition_imprint` the world's no-contact
+    "tactile_ref" `[S, S, 3]`) under plan `[H, 2]` (m per step in x, y)."""
     c, h = context["pose"].shape[0], plan.shape[0]
     steps = jnp.concatenate([plan, jnp.zeros((h, 4), plan.dtype)], axis=1)
     future = context["pose"][-1] + jnp.cumsum(steps, axis=0)
@@ -130,6 +131,8 @@ def plan_rollout(params, config: Config, form: str, mean, std, context: dict, pl
     if config.model.condition == "tactile":
         held = jnp.broadcast_to(context["tactile"][-1], (h, *vision.shape[1:]))
         batch["tactile"] = jnp.concatenate([context["tactile"], held])[None]
+    if config.model.condition_imprint:
+        batch["tactile_ref"] = context["tactile_ref"][None]
     predictions, aux = multistep.rollout(params, config, batch, context_frames=c, return_aux=True)
     return predictions[0, c - 1 :], aux["kernels"][0, c - 1 :], aux["masks"][0, c - 1 :]
 
@@ -191,10 +194,15 @@ jit_score = compiler.jit(score, static_argnames=("config", "form", "cost"))
 """Jitted `score`: compiles once per config, cost and shapes (one benchmark run)."""
 
 
-def as_context(frames: list) -> dict:
-    """The last C observations (a list of `world.Observation`) as float32 arrays."""
-    return {
+def as_context(frames: list, tactile_ref=None) -> dict:
+    """The last C observations (a list of `world.Observation`) as float32 arrays, with the
+    world's no-contact tactile frame `tactile_ref` `[S, S, 3]` uint8 when given (what
+    `model.condition_imprint` reads the imprint against)."""
+    context = {
         "vision": np.stack([o.vision for o in frames]).astype(np.float32) / 255.0,
         "tactile": np.stack([o.tactile for o in frames]).astype(np.float32) / 255.0,
         "pose": np.stack([o.pose for o in frames]).astype(np.float32),
     }
+    if tactile_ref is not None:
+        context["tactile_ref"] = tactile_ref.astype(np.float32) / 255.0
+    return context

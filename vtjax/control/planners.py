@@ -151,7 +151,8 @@ class ModelCEM:
         if self.tracker == "true":
             self.prob = costs.pixel_distribution(world.pixel(world.object_centre()), world.size)
         model, s = self.model, self.settings
-        context = foresight.as_context(self.history)
+        reference = world.tactile_ref if model.config.model.condition_imprint else None
+        context = foresight.as_context(self.history, reference)
         target = {**self.target, "prob": self.prob}
         weights = {
             "final": np.float32(s.final_weight),

@@ -242,6 +242,7 @@ class WindowIterator:
       trial [B] int32 index into ``trial_names``; start [B] int32 first frame of the window
       with occlusion: vision_input [B, T, H, W, 3] (box zeroed), occlusion_mask [B, T, H, W, 1].
       with contact_state: contact_state [B, T, 2] float32 (`contact_targets`).
+      with tactile_ref: tactile_ref [B, H, W, 3] float32, each window's trial's no-contact frame.
     With drop_remainder every batch has batch_size windows; without it the last may be smaller.
 
     ``batch_size`` is the global batch. In a run of ``process_count`` processes, the process
@@ -277,6 +278,7 @@ class WindowIterator:
         process_index: int = 0,
         process_count: int = 1,
         contact_state: bool = False,
+        tactile_ref: bool = False,
     ):
         if seq_len < 1 or stride < 1 or batch_size < 1:
             raise ValueError("seq_len, stride and batch_size must be positive")
@@ -309,6 +311,9 @@ class WindowIterator:
         # Normalise once: every window then slices ready-made float32 actions.
         self._actions = [normalize_actions(t.actions, stats) for t in self.trials]
         self._contact = [contact_targets(t) for t in self.trials] if contact_state else None
+        self._tactile_ref = None
+        if tactile_ref:
+            self._tactile_ref = [t.tactile_ref.astype(np.float32) / 255 for t in self.trials]
         self.windows = np.array(
             [
                 (i, s)
@@ -384,6 +389,8 @@ class WindowIterator:
         }
         if self._contact is not None:
             batch["contact_state"] = np.stack([self._contact[i][s : s + T] for i, s in picked])
+        if self._tactile_ref is not None:
+            batch["tactile_ref"] = np.stack([self._tactile_ref[i] for i in picked[:, 0]])
         if self.occlusion is not None:
             mask = self._occlusion_mask(picked, vision.shape[2], vision.shape[3])
             batch["occlusion_mask"] = mask

@@ -43,6 +43,7 @@ CONDITION = ("condition_zeroed", "condition_shuffled", "condition_other_trial")
 # The ablations of metrics.json: the model and the two baselines it must beat.
 BASELINES = ("model", "copy_last_frame", "shuffled_action")
 OTHER_CONDITION = "other_condition"  # the batch key of condition_other_trial's frames
+OTHER_REFERENCE = "other_tactile_ref"  # and of its trials' no-contact tactile references
 
 DEFINITIONS = {
     "copy_last_frame": "x_hat_k = the last ground-truth input frame x_{min(k-1, c-1)} for c "
@@ -52,7 +53,8 @@ DEFINITIONS = {
     "condition_zeroed": "the condition frames set to 0 at every step",
     "condition_shuffled": "each window's condition frames permuted in time (seed eval.seed)",
     "condition_other_trial": "the condition frames of the same frame range of the next trial "
-    "of the split (trial i gets trial (i + 1) mod N)",
+    "of the split (trial i gets trial (i + 1) mod N), with that trial's no-contact tactile "
+    "reference for model.condition_imprint",
 }
 
 
@@ -79,12 +81,15 @@ def permute_time(x: jax.Array, key: jax.Array) -> jax.Array:
     return jnp.take_along_axis(x, order.reshape(b, t, *([1] * (x.ndim - 2))), axis=1)
 
 
-def with_condition(config: Config, batch: dict, frames: jax.Array) -> dict:
-    """`batch` whose condition sense is `frames` `[B, T, H, W, 3]` (occluded input included)."""
+def with_condition(config: Config, batch: dict, frames: jax.Array, reference=None) -> dict:
+    """`batch` whose condition sense is `frames` `[B, T, H, W, 3]` (occluded input included)
+    and, when given, whose no-contact tactile reference is `reference` `[B, H, W, 3]`."""
     name = config.model.condition
     out = {**batch, name: frames}
     if name == "vision" and "vision_input" in batch:
         out["vision_input"] = frames
+    if reference is not None:
+        out["tactile_ref"] = reference
     return out
 
 
@@ -92,7 +97,8 @@ def predictions(
     params, config: Config, batch: dict, key, *, context_frames: int, ablations: tuple[str, ...]
 ) -> dict[str, jax.Array]:
     """`{ablation: [B, T-1, H, W, C]}` for `ablations` of one batch; condition_other_trial reads
-    `batch[OTHER_CONDITION]` `[B, T, H, W, 3]` (`other_trial_condition`)."""
+    `batch[OTHER_CONDITION]` `[B, T, H, W, 3]` and, if there, `batch[OTHER_REFERENCE]`
+    (`other_trial_condition`)."""
     seen, condition = multistep.model_inputs(config, batch)
 
     def roll(b):
@@ -107,20 +113,27 @@ def predictions(
             with_condition(config, batch, permute_time(condition, jax.random.split(key)[1]))
         ),
         "condition_other_trial": lambda: roll(
-            with_condition(config, batch, batch[OTHER_CONDITION])
+            with_condition(config, batch, batch[OTHER_CONDITION], batch.get(OTHER_REFERENCE))
         ),
     }
     return {name: make[name]() for name in ablations}
 
 
-def other_trial_condition(trials: list, config: Config, batch: dict) -> np.ndarray:
-    """The condition frames `[B, T, H, W, 3]` of trial (i + 1) mod N of `trials` (the split's,
-    in order) at each window's frames of `batch` ("trial" indices, "start" frames)."""
+def other_trial_condition(trials: list, config: Config, batch: dict) -> dict:
+    """`{OTHER_CONDITION: [B, T, H, W, 3]}`, the condition frames of trial (i + 1) mod N of
+    `trials` (the split's, in order) at each window's frames of `batch` ("trial" indices,
+    "start" frames), and with `model.condition_imprint` `{OTHER_REFERENCE: [B, H, W, 3]}`,
+    those trials' no-contact tactile references: another trial's touch, read against its own
+    reference."""
     name = config.model.condition
     n, t = len(trials), config.data.seq_len
-    frames = []
+    frames, references = [], []
     for trial, start in zip(batch["trial"], batch["start"], strict=True):
         other = trials[(int(trial) + 1) % n]
         s = min(int(start), getattr(other, name).shape[0] - t)
         frames.append(getattr(other, name)[s : s + t])
-    return np.stack(frames).astype(np.float32) / np.float32(255)
+        references.append(other.tactile_ref)
+    out = {OTHER_CONDITION: np.stack(frames).astype(np.float32) / np.float32(255)}
+    if config.model.condition_imprint:
+        out[OTHER_REFERENCE] = np.stack(references).astype(np.float32) / np.float32(255)
+    return out

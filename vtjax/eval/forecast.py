@@ -59,6 +59,8 @@ def predict(
     }
     if condition != "none":
         batch[condition] = (images[condition][:frames].astype(np.float32) / 255.0)[None]
+    if config.model.condition_imprint:
+        batch["tactile_ref"] = (recorded.tactile_ref.astype(np.float32) / 255.0)[None]
     predictions = model.jit_rollout(params, config, batch, context_frames=context)
     predictions = np.clip(np.asarray(predictions[0, context - 1 :]), 0.0, 1.0)
     out = rundir.writable(out, "--out")

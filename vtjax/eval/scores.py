@@ -22,13 +22,22 @@ from jax.sharding import Mesh
 from vtjax import compiler, metrics
 from vtjax.config import Config
 from vtjax.eval import ablations as ablations_lib
-from vtjax.eval.ablations import OTHER_CONDITION
+from vtjax.eval.ablations import OTHER_CONDITION, OTHER_REFERENCE
 from vtjax.model import multistep
 from vtjax.progress import Progress
 from vtjax.run import distributed, train_step
 from vtjax.run import state as state_lib
 
-MODEL_KEYS = ("vision", "tactile", "action", "vision_input", "occlusion_mask", OTHER_CONDITION)
+MODEL_KEYS = (
+    "vision",
+    "tactile",
+    "action",
+    "vision_input",
+    "occlusion_mask",
+    "tactile_ref",
+    OTHER_CONDITION,
+    OTHER_REFERENCE,
+)
 
 DEFINITIONS = {
     **metrics.DEFINITIONS,
@@ -293,7 +302,7 @@ def score_split(
             if mesh is not None:
                 batch_size = distributed.padded_size(batch_size, mesh)
         if other_trial:
-            raw = {**raw, OTHER_CONDITION: ablations_lib.other_trial_condition(trials, config, raw)}
+            raw = {**raw, **ablations_lib.other_trial_condition(trials, config, raw)}
         padded, weights = pad_batch(raw, batch_size)
         if mesh is None:
             batch = train_step.place_batch(model_batch(padded))

@@ -68,6 +68,26 @@ def condition_steps(config: Config, condition: jax.Array) -> jax.Array:
     return jnp.concatenate(frames, axis=-1) if len(frames) > 1 else frames[0]
 
 
+IMPRINT_UNIT = 0.02
+"""The unit of `imprint_steps`: an RMS difference of 0.02 (frames in [0, 1]) from the no-contact
+reference, about the most that sensor noise and lighting give without contact; in-contact DIGIT
+frames of the built-in data are 0.7-3 units (docs/model.md, section 8)."""
+
+
+def imprint_steps(config: Config, condition: jax.Array, reference: jax.Array) -> jax.Array:
+    """`model.condition_imprint`'s two numbers per step, `[B, T, H, W, 3]` tactile frames and the
+    trial's no-contact reference `[B, H, W, 3]` -> `[B, T-1, 2]`: the imprint's depth in the
+    newest fed frame (t, or t + 1 with `model.condition_next`), the RMS over pixels and
+    channels of that frame minus the reference in `IMPRINT_UNIT`s, and the deepest so far in
+    the window, held after a release (docs/model.md, section 8)."""
+    steps = condition.shape[1] - 1
+    difference = condition - reference[:, None]
+    depth = jnp.sqrt(jnp.mean(jnp.square(difference), axis=(2, 3, 4))) / IMPRINT_UNIT
+    held = lax.associative_scan(jnp.maximum, depth, axis=1)
+    newest = slice(config.model.condition_next, config.model.condition_next + steps)
+    return jnp.stack([depth[:, newest], held[:, newest]], axis=-1)
+
+
 def ground_truth_mask(
     steps: int, batch: int, context_frames: int, ground_truth_count=None, key=None
 ) -> jax.Array:
@@ -105,9 +125,10 @@ def rollout(
     """Predicts frames 1..T-1 of the target sense: `[B, T-1, H, W, 3]`.
 
     batch holds `[B, T, H, W, 3]` frames under "vision"/"tactile" (and optionally "vision_input")
-    and `[B, T, A]` actions under "action". The action fed at step t is that of frame
-    t + `model.action_offset`. With `return_aux` true, also returns per-step "masks"
-    `[B, T-1, H, W, N+1]`, "kernels" `[B, T-1, k, k, N]` and the fused "latent" f_c
+    and `[B, T, A]` actions under "action"; with `model.condition_imprint` also each window's
+    no-contact tactile reference `[B, H, W, 3]` under "tactile_ref". The action fed at step t
+    is that of frame t + `model.action_offset`. With `return_aux` true, also returns per-step
+    "masks" `[B, T-1, H, W, N+1]`, "kernels" `[B, T-1, k, k, N]` and the fused "latent" f_c
     `[B, T-1, H/8, W/8, C]` (with CBAM fusion also its "channel_attention" and
     "spatial_attention" gates, with `model.contact_head` "contact" `[B, T-1, 2]`,
     `vtjax.model.predictor.step`); `return_aux` a tuple of those names returns only them (the
@@ -123,19 +144,23 @@ def rollout(
     def time_major(x):
         return None if x is None else jnp.swapaxes(x, 0, 1)
 
+    imprint = None
+    if model.condition_imprint:
+        imprint = imprint_steps(config, condition, batch["tactile_ref"])
     xs = (
         time_major(frames[:, :steps]),
         time_major(None if condition is None else condition_steps(config, condition)),
         time_major(actions),
+        time_major(imprint),
         ground_truth_mask(steps, b, context_frames, ground_truth_count, key),
     )
 
     def body(carry, inputs):
         state, previous = carry
-        ground_truth, condition_frame, action, use_ground_truth = inputs
+        ground_truth, condition_frame, action, imprint, use_ground_truth = inputs
         frame = jnp.where(use_ground_truth[:, None, None, None], ground_truth, previous)
         prediction, state, aux = predictor.step(
-            params, config, state, frame, condition_frame, action
+            params, config, state, frame, condition_frame, action, imprint
         )
         if isinstance(return_aux, tuple):
             aux = {name: aux[name] for name in return_aux}

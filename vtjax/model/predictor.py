@@ -21,16 +21,17 @@ Sizes for an H x W input (the paper: 256 x 256); every channel count is multipli
 - composite: x_{t+1} = mask_0 x_t + sum_n mask_n J_n (no "from scratch" image; all N kernels used).
 
 Off by default (docs/model.md, section 8): `model.condition_next` also feeds the condition frame
-t + 1 (6 input channels), `model.condition_skip` adds the condition encoder's enc0 and enc1 to
-the decoder's skips, `model.condition_range` also feeds each pixel's range over the
-condition frames so far, `model.condition_pool` appends the condition latent's spatial mean and
-max to the action at the bottleneck, `model.cbam_min_hidden` floors CBAM's hidden width, and
-`model.generated_image` adds Finn et al.'s "from scratch" image (conv1x1 -> 3 of the decoder's
-last features, sigmoid) as one more composited candidate with its own mask N + 1, so the model
-can paint what no kernel can move from x_t (a contact that appears on a flat gel), and
-`model.contact_head` adds an auxiliary head on f_c (spatial mean and max, dense -> 2) that
-predicts the predicted frame's contact logit and indentation (mm), so that the fused latent has
-to carry the contact state (a departure from the paper; its loss is `multistep.contact_loss`).
+t + 1 (6 input channels), `model.condition_skip` adds the condition encoder's enc0 and enc1 to the
+decoder's skips, `model.condition_range` also feeds each pixel's range over the condition frames so
+far, `model.condition_pool` appends the condition latent's spatial mean and max to the action at
+the bottleneck, `model.condition_imprint` appends there the tactile imprint's depth now and deepest
+so far (`multistep.imprint_steps`), `model.cbam_min_hidden` floors CBAM's hidden width, and
+`model.generated_image` adds Finn et al.'s "from scratch" image (conv1x1 -> 3 of the decoder's last
+features, sigmoid) as one more composited candidate with its own mask N + 1, so the model can paint
+what no kernel can move from x_t (a contact that appears on a flat gel), and `model.contact_head`
+adds an auxiliary head on f_c (spatial mean and max, dense -> 2) that predicts the predicted
+frame's contact logit and indentation (mm), so that the fused latent has to carry the contact state
+(a departure from the paper; its loss is `multistep.contact_loss`).
 
 Decisions where the paper is silent (also in the README): LayerNorm eps 1e-5 (1e-12 for TF
 parity via `model.layer_norm_epsilon`); one fusion ConvLSTM by default (Figure 2's caption says
@@ -74,6 +75,7 @@ MASK_DECODER = (
     ("up", "up3", 3, 64, True),
 )
 LATENT_CHANNELS = 64
+IMPRINT_FEATURES = 2  # `model.condition_imprint`: the imprint's depth now and deepest so far
 FUSION_CHANNELS = 128
 
 
@@ -237,7 +239,7 @@ def init_params(config: Config, key: jax.Array) -> dict:
             min_hidden=model.cbam_min_hidden,
         )
     bottleneck_in = fused_channels(model) + (model.action_dim if model.use_action else 0)
-    bottleneck_in += 2 * latent * model.condition_pool
+    bottleneck_in += 2 * latent * model.condition_pool + IMPRINT_FEATURES * model.condition_imprint
     params["bottleneck"] = layers.init_conv(keys["bottleneck"], 1, bottleneck_in, latent)
     n_taps = model.num_kernels * model.kernel_size**2
     params["cdna_kernels"] = layers.init_dense(keys["kernels"], (size // 8) ** 2 * latent, n_taps)
@@ -306,15 +308,16 @@ def conv_algorithms(config: Config) -> dict[str, str]:
     return out
 
 
-def step(params: dict, config: Config, state: dict, frame, condition_frame, action):
+def step(params: dict, config: Config, state: dict, frame, condition_frame, action, imprint=None):
     """One prediction step.
 
     frame `[B, H, W, 3]` (x_t), condition_frame `[B, H, W, 3]` or None (with
     `model.condition_next` `[B, H, W, 6]`: the condition frames t and t + 1 on channels; see
     `multistep.condition_steps` for every option),
-    action `[B, A]` or None. `state` is `zero_state`'s structure, or None for the zero state
-    of a sequence's first step: the ConvLSTM gates then skip the convolution of the zero
-    hidden half (`layers.conv_lstm`), the same values.
+    action `[B, A]` or None, imprint `[B, 2]` with `model.condition_imprint`
+    (`multistep.imprint_steps`), else None. `state` is `zero_state`'s structure, or None for
+    the zero state of a sequence's first step: the ConvLSTM gates then skip the convolution of
+    the zero hidden half (`layers.conv_lstm`), the same values.
     Returns (prediction x_{t+1} `[B, H, W, 3]`, new state, aux) with aux = {"masks":
     `[B, H, W, N+1]` (`[B, H, W, N+2]` with `model.generated_image`, the last weighting the
     generated image), "kernels": `[B, k, k, N]`, "latent": f_c `[B, H/8, W/8, 64w]`}, and with
@@ -375,6 +378,8 @@ def step(params: dict, config: Config, state: dict, frame, condition_frame, acti
         )
         fused, attention = layers.cbam(params["fusion"]["cbam"], fused, dtype, return_gates=True)
     vectors = ([action] if model.use_action else []) + (bypass if model.condition_pool else [])
+    if model.condition_imprint:
+        vectors.append(imprint)
     if vectors:
         b, h, w, _ = fused.shape
         vector = jnp.concatenate(vectors, axis=-1).astype(fused.dtype)

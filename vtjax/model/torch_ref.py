@@ -312,6 +312,7 @@ class Predictor(nn.Module):
         self.condition_change = m.condition_change
         self.condition_range = m.condition_range
         self.condition_pool = m.condition_pool
+        self.condition_imprint = m.condition_imprint
         self.condition_skip = m.condition_skip
         self.use_action = m.use_action
         self.action_offset = m.action_offset
@@ -338,6 +339,7 @@ class Predictor(nn.Module):
             )
             fused = ch(128)
         vector = (m.action_dim if m.use_action else 0) + 2 * ch(64) * m.condition_pool
+        vector += 2 * m.condition_imprint
         self.bottleneck = nn.Conv2d(fused + vector, ch(64), 1)
         side = config.data.image_size // 8
         self.cdna_fc = nn.Linear(ch(64) * side * side, m.num_kernels * m.kernel_size**2)
@@ -355,7 +357,7 @@ class Predictor(nn.Module):
                 if module.bias is not None:
                     nn.init.zeros_(module.bias)
 
-    def step(self, frame, condition_frame, action, state=None):
+    def step(self, frame, condition_frame, action, state=None, imprint=None):
         """x_t `[B, 3, H, W]` (+ condition `[B, 3, H, W]`, or `[B, 6, H, W]` with frames t and
         t + 1 when `condition_next`; action `[B, A]`) -> x_{t+1}.
 
@@ -363,6 +365,7 @@ class Predictor(nn.Module):
         (N+2 with `generated_image`),
         "kernels" `[B, N, k, k]`, "latent" f_c `[B, 64w, H/8, W/8]`}, with `contact_head` also
         "contact" `[B, 2]` (contact logit, indentation in mm); state None starts a sequence.
+        imprint `[B, 2]`: with `condition_imprint`, the imprint's depth now and deepest so far.
         """
         state, new_state, vectors = state or {}, {}, [action] if self.use_action else []
         z, skips, new_state["target"] = self.target_encoder(frame, state.get("target"))
@@ -378,6 +381,8 @@ class Predictor(nn.Module):
                     torch.cat(pair, dim=1) for pair in zip(skips, condition_skips, strict=True)
                 )
         z, new_state["fusion"] = self.fusion(z, state.get("fusion"))
+        if self.condition_imprint:
+            vectors.append(imprint)
         if vectors:
             vector = torch.cat(vectors, dim=1)
             z = torch.cat([z, vector[:, :, None, None].expand(-1, -1, *z.shape[-2:])], dim=1)
@@ -406,6 +411,7 @@ class Predictor(nn.Module):
         context_frames: int = 1,
         ground_truth_mask: torch.Tensor | None = None,
         return_contact: bool = False,
+        reference: torch.Tensor | None = None,
     ):
         """Predicts frames 1..T-1 of a window: frames `[B, T, 3, H, W]` -> `[B, T-1, 3, H, W]`
         (with `return_contact`, also the contact head's outputs `[B, T-1, 2]`).
@@ -414,15 +420,18 @@ class Predictor(nn.Module):
         fed at step t is that of frame t + `action_offset`, the condition that of frame t (and
         of frame t + 1 with `condition_next`, and their changes since frame 0 with
         `condition_change`, and each pixel's range over frames 0 to the newest fed one with
-        `condition_range`). `ground_truth_mask` `[T-1, B]` (bool)
-        says which samples get the ground-truth frame at each step, the others their previous
-        prediction; by default all samples for t < `context_frames` and none afterwards. Pass a
-        random subset after the context for Finn's scheduled sampling.
+        `condition_range`); with `condition_imprint`, `reference` `[B, 3, H, W]` is the
+        no-contact tactile frame the imprint's depth is read against. `ground_truth_mask`
+        `[T-1, B]` (bool) says which samples get the ground-truth frame at each step, the others
+        their previous prediction; by default all samples for t < `context_frames` and none
+        afterwards. Pass a random subset after the context for Finn's scheduled sampling.
         """
         b, t = frames.shape[:2]
         if ground_truth_mask is None:
             ground_truth_mask = context_mask(t - 1, b, context_frames, frames.device)
         state, prediction, predictions, contacts = None, torch.zeros_like(frames[:, 0]), [], []
+        if self.condition_imprint:  # RMS from the reference in multistep.IMPRINT_UNIT
+            depth = (condition - reference[:, None]).square().mean(dim=(2, 3, 4)).sqrt() / 0.02
         for i in range(t - 1):
             use_truth = ground_truth_mask[i].view(b, 1, 1, 1)
             frame = torch.where(use_truth, frames[:, i], prediction)
@@ -435,11 +444,16 @@ class Predictor(nn.Module):
                     so_far = condition[:, : i + 2 if self.condition_next else i + 1]
                     fed.append(so_far.amax(dim=1) - so_far.amin(dim=1))
                 condition_frame = torch.cat(fed, dim=1)
+            imprint = None
+            if self.condition_imprint:
+                newest = i + self.condition_next
+                imprint = torch.stack([depth[:, newest], depth[:, : newest + 1].amax(dim=1)], 1)
             prediction, state, aux = self.step(
                 frame,
                 condition_frame,
                 actions[:, i + self.action_offset] if self.use_action else None,
                 state,
+                imprint,
             )
             predictions.append(prediction)
             contacts.append(aux.get("contact"))
@@ -454,19 +468,31 @@ def context_mask(steps: int, batch: int, context_frames: int, device=None) -> to
     return (t < context_frames).expand(steps, batch)
 
 
-BATCH_KEYS = ("vision", "tactile", "vision_input", "occlusion_mask", "action", "contact_state")
+BATCH_KEYS = (
+    "vision",
+    "tactile",
+    "vision_input",
+    "occlusion_mask",
+    "action",
+    "contact_state",
+    "tactile_ref",
+)
 
 
 def to_torch_batch(batch: dict) -> dict[str, torch.Tensor]:
     """The arrays of a vtjax batch that the model and its loss read, as float32 tensors: NHWC
-    frames `[B, T, H, W, 3]` (and masks `[B, T, H, W, 1]`) become NCHW `[B, T, 3, H, W]`;
-    actions `[B, T, A]` and the contact targets `[B, T, 2]` stay as they are."""
+    frames `[B, T, H, W, 3]` (and masks `[B, T, H, W, 1]`) become NCHW `[B, T, 3, H, W]`, the
+    tactile reference `[B, H, W, 3]` becomes `[B, 3, H, W]`; actions `[B, T, A]` and the contact
+    targets `[B, T, 2]` stay as they are."""
     out = {}
     for key in BATCH_KEYS:
         if key in batch:
             tensor = torch.as_tensor(np.asarray(batch[key]), dtype=torch.float32)
-            frames = tensor.ndim == 5
-            out[key] = tensor.permute(0, 1, 4, 2, 3).contiguous() if frames else tensor
+            if tensor.ndim == 5:
+                tensor = tensor.permute(0, 1, 4, 2, 3)
+            elif key == "tactile_ref":
+                tensor = tensor.permute(0, 3, 1, 2)
+            out[key] = tensor.contiguous()
     return out
 
 
@@ -497,6 +523,7 @@ def rollout(
         context_frames=context_frames,
         ground_truth_mask=ground_truth_mask,
         return_contact=return_contact,
+        reference=batch.get("tactile_ref"),
     )
 
 

@@ -127,6 +127,7 @@ def _iterator(config: Config, run_data: RunData, split_name: str, **kwargs) -> d
             prefetch=d.prefetch,
             windows=d.windows,
             change_within=d.change_within,
+            tactile_ref=config.model.condition_imprint,
             **kwargs,
         )
     except ValueError as err:

@@ -78,8 +78,8 @@ def _make_train_step(config: Config, mesh: Mesh | None):
 
 def train_batch(config: Config, batch: dict) -> dict:
     """The arrays the loss reads; the rest (trial names, masks) stays on the host, except the
-    occlusion box when the loss weights it (`train.loss_region = "box"`) and the contact
-    targets of `model.contact_head`."""
+    occlusion box when the loss weights it (`train.loss_region = "box"`), the contact
+    targets of `model.contact_head` and the tactile reference of `model.condition_imprint`."""
     keep = {config.model.target, "action", "vision_input"}
     if config.model.condition != "none":
         keep.add(config.model.condition)
@@ -87,6 +87,8 @@ def train_batch(config: Config, batch: dict) -> dict:
         keep.add("occlusion_mask")
     if config.model.contact_head:
         keep.add("contact_state")
+    if config.model.condition_imprint:
+        keep.add("tactile_ref")
     return {key: batch[key] for key in keep if key in batch}
 
 
