@@ -28,6 +28,16 @@ SYNTH_FRAMINGS = ("interaction", "wide")  # vtjax.data.synth.physics.FRAMINGS
 COMPUTE_DTYPES = ("float32", "bfloat16")
 CONV_ALGORITHMS = ("direct", "winograd", "auto")  # vtjax.model.winograd; docs/speed.md
 LOSS_REGIONS = ("moving", "box")
+# Model fields that say how the condition sense is fed (docs/model.md, section 8): each needs a
+# condition sense, and a config without one has them off.
+CONDITION_FEEDS = (
+    "condition_next",
+    "condition_change",
+    "condition_range",
+    "condition_pool",
+    "condition_imprint",
+    "condition_skip",
+)
 
 
 class ConfigError(VtjaxError, ValueError):
@@ -281,14 +291,7 @@ def validate(config: Config) -> None:
     )
     _fail(m.cbam_reduction >= 1, "model.cbam_reduction must be >= 1")
     _fail(m.cbam_min_hidden >= 1, "model.cbam_min_hidden must be >= 1")
-    for field in (
-        "condition_next",
-        "condition_change",
-        "condition_range",
-        "condition_pool",
-        "condition_imprint",
-        "condition_skip",
-    ):
+    for field in CONDITION_FEEDS:
         _fail(
             not getattr(m, field) or m.condition != "none",
             f"model.{field}=true needs a condition sense: set model.condition to the other sense",

@@ -572,7 +572,8 @@ def test_a_condition_fed_differently_is_still_one_input_apart_from_none():
     with_ = config_lib.load(configs / "vision_tactile_action.json")
     without = config_lib.load(configs / "vision_action.json")
     fed = config_lib.replace(with_, model={"condition_next": True, "condition_skip": True})
-    for pair in ((with_, without), (fed, without), (without, fed)):
+    imprint = config_lib.replace(with_, model={"condition_imprint": True})
+    for pair in ((with_, without), (fed, without), (without, fed), (imprint, without)):
         input_, used, unused = suite_report.one_input_apart(*pair)
         assert input_ == "condition" and used.model.condition == "tactile"
         assert unused.model.condition == "none"

@@ -125,20 +125,10 @@ def group_table(suite: dict, group: str, scores: dict) -> dict:
     return out
 
 
-# Model fields that say how the condition sense is fed; a config without one has them off.
-CONDITION_FEEDS = (
-    "condition_next",
-    "condition_change",
-    "condition_range",
-    "condition_pool",
-    "condition_skip",
-)
-
-
 def one_input_apart(a: Config, b: Config) -> tuple[str, Config, Config] | None:
     """(input, config with it, config without it) when `a` and `b` differ by one input alone:
     "condition" (one has a condition sense, the other `model.condition="none"`; the first may
-    also feed it differently, `CONDITION_FEEDS`, which mean nothing without one) or "action"
+    also feed it differently, `config.CONDITION_FEEDS`, which mean nothing without one) or "action"
     (`model.use_action`); None otherwise."""
     da = {**config_lib.to_dict(a), "name": ""}
     db = {**config_lib.to_dict(b), "name": ""}
@@ -146,7 +136,7 @@ def one_input_apart(a: Config, b: Config) -> tuple[str, Config, Config] | None:
     if da != db:
         return None
     differ = {key for key in ma if ma[key] != mb[key]}
-    if "condition" in differ and differ <= {"condition", *CONDITION_FEEDS}:
+    if "condition" in differ and differ <= {"condition", *config_lib.CONDITION_FEEDS}:
         if "none" not in (a.model.condition, b.model.condition):
             return None
         return ("condition", b, a) if a.model.condition == "none" else ("condition", a, b)
