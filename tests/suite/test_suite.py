@@ -103,6 +103,25 @@ def test_interrupted_and_rerun_suite_gives_the_report_of_an_uninterrupted_one(st
     assert report_files(cut) == report_files(straight)
 
 
+def test_a_finished_run_whose_config_changed_since_stops_the_suite(straight, tmp_path):
+    """A finished run is never trained again, so a run folder trained with another config than
+    the suite now gives it (a config file edited since) stops the rerun with one error naming
+    the folder and the changed field, before anything is trained or reported."""
+    straight, extra = straight
+    out = tmp_path / "out"
+    shutil.copytree(straight, out)
+    run = out / "runs" / "vision_action-seed0"
+    saved = json.loads((run / "config.json").read_text())
+    saved["model"]["num_kernels"] += 1
+    (run / "config.json").write_text(json.dumps(saved))
+    report = (out / "report" / "tables.json").read_text()
+    with pytest.raises(
+        spec.SuiteError, match=r"vision_action-seed0 was finished .*model\.num_kernels"
+    ):
+        runner.run_suite("ci", out, overrides=extra)
+    assert (out / "report" / "tables.json").read_text() == report
+
+
 def test_suite_files_and_options_are_checked(tmp_path):
     paper, _ = spec.load_suite("paper")
     assert set(paper["groups"]) == {

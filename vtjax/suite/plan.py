@@ -119,6 +119,31 @@ def plan(settings: dict, out: pathlib.Path) -> list[SuiteRun]:
     return runs
 
 
+def check_finished(runs: list[SuiteRun]) -> None:
+    """SuiteError unless every finished run was trained with the config the suite gives it now.
+    A finished run is not trained again, so a config file edited since (or a suite folder
+    rerun from another checkout) would otherwise report the old run under the new config."""
+    for run in runs:
+        saved_file = run.workdir / "config.json"
+        if not finished(run) or not saved_file.is_file():
+            continue
+        saved = config_lib.to_dict(config_lib.from_saved(json.loads(saved_file.read_text())))
+        planned = config_lib.to_dict(run.config)
+        changed = [
+            f"{section}.{key}"
+            for section, values in planned.items()
+            if isinstance(values, dict)
+            for key in values
+            if saved.get(section, {}).get(key) != values[key]
+        ]
+        if changed:
+            raise SuiteError(
+                f"{run.workdir} was finished with another config than {run.config_name} gives "
+                f"now ({', '.join(changed)} differ): the config file changed since it ran. "
+                f"Move that run folder away to train it again, or pass another --out"
+            )
+
+
 def distinct(runs: list[SuiteRun]) -> list[SuiteRun]:
     """The runs to train: one per run directory, the first name that asks for it."""
     first: dict[pathlib.Path, SuiteRun] = {}
@@ -189,7 +214,16 @@ def _record_settings(out: pathlib.Path, settings: dict) -> dict:
             only = saved["only"] + [g for g in settings["only"] if g not in saved["only"]]
         else:
             only = []
-        settings = {**saved, "suite": settings["suite"], "seeds": seeds, "only": only}
+        # the configs are read beside this process's suite file (its checkout), and
+        # `check_finished` refuses finished runs that they no longer describe
+        settings = {
+            **saved,
+            "suite": settings["suite"],
+            "suite_file": settings["suite_file"],
+            "suite_dir": settings["suite_dir"],
+            "seeds": seeds,
+            "only": only,
+        }
     rundir.write_atomically(path, json.dumps(settings, indent=1))
     return settings
 

@@ -19,6 +19,7 @@ from vtjax.suite.plan import (
     SuiteRun,
     ceiling_inputs,
     ceiling_jobs,
+    check_finished,
     distinct,
     eval_dir,
     finished,
@@ -181,6 +182,7 @@ def run_suite(
     planned = plan({**settings, "seeds": requested["seeds"], "only": requested["only"]}, out)
     check_controls(settings["suite"], planned)
     runs = distinct(planned)
+    check_finished(runs)
     todo = [run for run in runs if not finished(run)]
     print(
         f"suite: {len(runs)} runs, {len(runs) - len(todo)} finished, {len(todo)} to do", flush=True
