@@ -301,7 +301,13 @@ def test_a_model_reading_the_imprint_plans_against_the_worlds_reference(tmp_path
     """With `model.condition_imprint` the planner's window carries the world's no-contact
     tactile frame: `plan_rollout` equals the rollout of that window built by hand, and
     another reference changes the prediction."""
-    run = untrained_run(tmp_path / "run", condition="tactile", condition_imprint=True)
+    run = untrained_run(
+        tmp_path / "run",
+        condition="tactile",
+        condition_imprint=True,
+        fusion="concat",
+        num_kernels=2,
+    )
     model = foresight.open_model(run)
     world = world_lib.PushWorld("ball", size=SIZE, frames=40, noise=False)
     first = world.reset(0, 0)

@@ -459,7 +459,13 @@ def test_predict_feeds_an_imprint_model_the_trials_tactile_reference(run_meta, t
 
     config = config_lib.load(
         pathlib.Path(__file__).resolve().parents[2] / "configs" / "quickstart.json",
-        ["model.width=0.125", "model.condition=tactile", "model.condition_imprint=true"],
+        [  # the smallest model with a touch input: quick to compile
+            "model.width=0.125",
+            "model.condition=tactile",
+            "model.condition_imprint=true",
+            "model.fusion=concat",
+            "model.num_kernels=2",
+        ],
     )
     run = foresight.write_untrained_run(tmp_path / "run", config)
     name = run_meta["splits"]["test"][0]

@@ -392,6 +392,8 @@ def local_suite(tmp_path: pathlib.Path, out: pathlib.Path, straight: pathlib.Pat
     shutil.rmtree(out / "report")
     local = json.loads((spec.SUITES_DIR / "ci.json").read_text())
     local["ceilings"] = {"samples": 4, "keep": 2}
+    for scale in local["scales"].values():  # configs resolve beside the suite file: point home
+        scale["configs"] = str((spec.SUITES_DIR / scale["configs"]).resolve())
     local["controls"] = [
         {
             "control": "act",

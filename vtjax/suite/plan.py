@@ -119,10 +119,16 @@ def plan(settings: dict, out: pathlib.Path) -> list[SuiteRun]:
     return runs
 
 
+# Where a run's data lives, not what it is: a dataset moved (or a suite folder carried to
+# another machine) changes these without changing any finished run.
+DATA_LOCATIONS = ("data.root", "data.synthetic_dir")
+
+
 def check_finished(runs: list[SuiteRun]) -> None:
-    """SuiteError unless every finished run was trained with the config the suite gives it now.
-    A finished run is not trained again, so a config file edited since (or a suite folder
-    rerun from another checkout) would otherwise report the old run under the new config."""
+    """SuiteError unless every finished run was trained with the config the suite gives it now,
+    `DATA_LOCATIONS` aside. A finished run is not trained again, so a config file edited since
+    (or a suite folder rerun from another checkout) would otherwise report the old run under
+    the new config."""
     for run in runs:
         saved_file = run.workdir / "config.json"
         if not finished(run) or not saved_file.is_file():
@@ -135,6 +141,7 @@ def check_finished(runs: list[SuiteRun]) -> None:
             if isinstance(values, dict)
             for key in values
             if saved.get(section, {}).get(key) != values[key]
+            and f"{section}.{key}" not in DATA_LOCATIONS
         ]
         if changed:
             raise SuiteError(
