@@ -7,6 +7,7 @@ import itertools
 import json
 import os
 import pathlib
+import re
 import shutil
 import signal
 import socket
@@ -106,19 +107,23 @@ def test_interrupted_and_rerun_suite_gives_the_report_of_an_uninterrupted_one(st
 def test_a_finished_run_whose_config_changed_since_stops_the_suite(straight, tmp_path):
     """A finished run is never trained again, so a run folder trained with another config than
     the suite now gives it (a config file edited since) stops the rerun with one error naming
-    the folder and the changed field, before anything is trained or reported."""
+    the folder and the changed field, before anything is trained or reported. Where its data
+    lived (`plan.DATA_LOCATIONS`) is not part of what a run is, so it is not named."""
     straight, extra = straight
     out = tmp_path / "out"
     shutil.copytree(straight, out)
     run = out / "runs" / "vision_action-seed0"
     saved = json.loads((run / "config.json").read_text())
     saved["model"]["num_kernels"] += 1
+    saved["data"]["synthetic_dir"] = str(tmp_path / "moved" / "synthetic")
+    saved["data"]["root"] = str(tmp_path / "moved" / "recorded")
     (run / "config.json").write_text(json.dumps(saved))
     report = (out / "report" / "tables.json").read_text()
     with pytest.raises(
         spec.SuiteError, match=r"vision_action-seed0 was finished .*model\.num_kernels"
-    ):
+    ) as refused:
         runner.run_suite("ci", out, overrides=extra)
+    assert re.search(r"\(([^)]*) differ\)", str(refused.value))[1] == "model.num_kernels"
     assert (out / "report" / "tables.json").read_text() == report
 
 
